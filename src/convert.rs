@@ -1,0 +1,159 @@
+//! Source files → prepared MCAP files, one file at a time.
+
+use std::collections::BTreeMap;
+use std::fs::File;
+use std::io::{BufWriter, Read, Write};
+use std::path::{Path, PathBuf};
+
+use sha2::{Digest, Sha256};
+
+use crate::format::attrs::{Attr, AttrMap};
+use crate::format::reader::PreparedFile;
+use crate::format::writer::{PreparedWriter, WriteError, WriterOptions};
+use crate::format::meta;
+use crate::libero::{self, LiberoError};
+
+/// The input formats `convert` reads. A closed enum: adding one is a compile error at
+/// every place that must handle it.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum SourceFormat {
+    /// One LIBERO HDF5 demonstration file per task.
+    LiberoHdf5,
+}
+
+impl SourceFormat {
+    /// The format of a path, from its name; `None` when it is not an input.
+    pub fn detect(path: &Path) -> Option<SourceFormat> {
+        match path.extension().and_then(|e| e.to_str()) {
+            Some("hdf5" | "h5") => Some(SourceFormat::LiberoHdf5),
+            _ => None,
+        }
+    }
+
+    pub fn name(self) -> &'static str {
+        match self {
+            SourceFormat::LiberoHdf5 => "libero_hdf5",
+        }
+    }
+}
+
+#[derive(Clone, Debug, Default)]
+pub struct ConvertOptions {
+    pub writer: WriterOptions,
+    /// Replace an existing output that was converted from a different source.
+    pub overwrite: bool,
+}
+
+#[derive(Debug)]
+pub enum Outcome {
+    Written { output: PathBuf, episodes: usize, steps: usize, input_bytes: u64, output_bytes: u64 },
+    /// The output exists and was converted from this very source by this format version.
+    UpToDate { output: PathBuf },
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum ConvertError {
+    #[error(transparent)]
+    Libero(#[from] LiberoError),
+    #[error("{0}: cannot read: {1}")]
+    Read(PathBuf, std::io::Error),
+    #[error("{0}: cannot write: {1}")]
+    Write(PathBuf, String),
+    #[error("{0}: already exists and was converted from another source; hint: pass --overwrite to replace it")]
+    Exists(PathBuf),
+}
+
+/// The prepared file's name for a source file.
+pub fn output_name(input: &Path) -> String {
+    let stem = input.file_stem().and_then(|s| s.to_str()).unwrap_or("task");
+    format!("{stem}.mcap")
+}
+
+/// SHA-256 of a file, hex.
+pub fn sha256_file(path: &Path) -> Result<String, std::io::Error> {
+    let mut f = File::open(path)?;
+    let mut h = Sha256::new();
+    let mut buf = vec![0u8; 1 << 20];
+    loop {
+        let n = f.read(&mut buf)?;
+        if n == 0 {
+            break;
+        }
+        h.update(&buf[..n]);
+    }
+    Ok(format!("{:x}", h.finalize()))
+}
+
+fn attrs_record(map: &AttrMap) -> BTreeMap<String, String> {
+    map.iter().map(|(k, v)| (k.clone(), serde_json::to_string(v).unwrap_or_default())).collect()
+}
+
+/// Converts one source file into `out_dir`. `progress` receives input bytes as they are done.
+pub fn convert_file(input: &Path, out_dir: &Path, opts: &ConvertOptions, progress: &(dyn Fn(u64) + Sync)) -> Result<Outcome, ConvertError> {
+    match SourceFormat::detect(input) {
+        Some(SourceFormat::LiberoHdf5) | None => convert_libero(input, out_dir, opts, progress),
+    }
+}
+
+fn convert_libero(input: &Path, out_dir: &Path, opts: &ConvertOptions, progress: &(dyn Fn(u64) + Sync)) -> Result<Outcome, ConvertError> {
+    let plan = libero::plan(input)?;
+    let sha = sha256_file(input).map_err(|e| ConvertError::Read(input.into(), e))?;
+    let output = out_dir.join(output_name(input));
+    if output.exists() {
+        let same = PreparedFile::open(&output).ok().is_some_and(|f| f.info().get("source_sha256") == Some(&sha));
+        if same && !opts.overwrite {
+            progress(plan.data_bytes);
+            return Ok(Outcome::UpToDate { output });
+        }
+        if !opts.overwrite {
+            return Err(ConvertError::Exists(output));
+        }
+    }
+    let werr = |e: String| ConvertError::Write(output.clone(), e);
+    let tmp = tempfile::Builder::new()
+        .prefix(".dmpel-convert-")
+        .suffix(".mcap.tmp")
+        .tempfile_in(out_dir)
+        .map_err(|e| werr(e.to_string()))?;
+    let (tmp_file, tmp_path) = tmp.into_parts();
+    let source = libero::Source::open(&plan)?;
+    let w = BufWriter::with_capacity(1 << 20, tmp_file);
+    let mut writer = PreparedWriter::new(w, plan.keys.clone(), plan.control_rate_hz, &plan.image_convention, &opts.writer)
+        .map_err(|e| werr(e.to_string()))?;
+    let mut steps = 0;
+    for demo in &plan.demos {
+        let arrays = source.read_demo(&plan, demo)?;
+        let bytes: u64 = arrays.iter().map(|a| a.data.len() as u64).sum();
+        writer.write_episode(&demo.name, &demo.attrs, &arrays).map_err(|e| match e {
+            WriteError::Data { key, msg } => werr(format!("{key}: {msg}")),
+            other => werr(other.to_string()),
+        })?;
+        steps += demo.num_steps;
+        progress(bytes);
+    }
+    let file_name = input.file_name().and_then(|s| s.to_str()).unwrap_or("").to_string();
+    let mut info = BTreeMap::from([
+        ("source_format".to_string(), SourceFormat::LiberoHdf5.name().to_string()),
+        ("source_file".to_string(), file_name),
+        ("source_sha256".to_string(), sha),
+        ("source_bytes".to_string(), std::fs::metadata(input).map(|m| m.len()).unwrap_or(0).to_string()),
+        ("task".to_string(), plan.task.clone()),
+        ("language_instruction".to_string(), plan.language_instruction.clone()),
+        ("image_convention".to_string(), plan.image_convention.clone()),
+    ]);
+    if let Some(env) = plan.data_attrs.get("env_name").and_then(Attr::as_str) {
+        info.insert("env_name".into(), env.to_string());
+    }
+    let mut extra = vec![(meta::HDF5_DATA_ATTRS.to_string(), attrs_record(&plan.data_attrs))];
+    if !plan.root_attrs.is_empty() {
+        extra.push((meta::HDF5_ROOT_ATTRS.to_string(), attrs_record(&plan.root_attrs)));
+    }
+    let mut w = writer.finish(info, extra).map_err(|e| werr(e.to_string()))?;
+    w.flush().map_err(|e| werr(e.to_string()))?;
+    let f = w.into_inner().map_err(|e| werr(e.to_string()))?;
+    f.sync_all().map_err(|e| werr(e.to_string()))?;
+    let output_bytes = f.metadata().map(|m| m.len()).unwrap_or(0);
+    drop(f);
+    tmp_path.persist(&output).map_err(|e| werr(e.error.to_string()))?;
+    Ok(Outcome::Written { output, episodes: plan.demos.len(), steps, input_bytes: plan.data_bytes, output_bytes })
+}
