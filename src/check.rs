@@ -69,9 +69,15 @@ pub fn inspect(f: &PreparedFile) -> Inspection {
     let mut groups: BTreeMap<Vec<String>, ChunkGroup> = BTreeMap::new();
     let mut compressions: Vec<String> = Vec::new();
     for c in &s.chunk_indexes {
-        let mut topics: Vec<String> = c.message_index_offsets.keys().filter_map(|id| topic_of.get(id).cloned()).collect();
+        let mut topics: Vec<String> =
+            c.message_index_offsets.keys().filter_map(|id| topic_of.get(id).cloned()).collect();
         topics.sort();
-        let g = groups.entry(topics.clone()).or_insert(ChunkGroup { topics, chunks: 0, uncompressed_bytes: 0, compressed_bytes: 0 });
+        let g = groups.entry(topics.clone()).or_insert(ChunkGroup {
+            topics,
+            chunks: 0,
+            uncompressed_bytes: 0,
+            compressed_bytes: 0,
+        });
         g.chunks += 1;
         g.uncompressed_bytes += c.uncompressed_size;
         g.compressed_bytes += c.compressed_size;
@@ -113,7 +119,9 @@ pub fn validate(f: &PreparedFile, limit: usize) -> Vec<String> {
     // Header profile.
     match mcap::read::LinearReader::new(f.bytes()).and_then(|mut r| r.next().ok_or(mcap::McapError::UnexpectedEof)?) {
         Ok(mcap::records::Record::Header(h)) if h.profile == PROFILE => {}
-        Ok(mcap::records::Record::Header(h)) => report(format!("header profile is `{}`, expected `{PROFILE}`", h.profile)),
+        Ok(mcap::records::Record::Header(h)) => {
+            report(format!("header profile is `{}`, expected `{PROFILE}`", h.profile))
+        }
         Ok(_) => report("first record is not a header".into()),
         Err(e) => report(format!("cannot read header: {e}")),
     }
@@ -168,7 +176,10 @@ pub fn validate(f: &PreparedFile, limit: usize) -> Vec<String> {
                     report(format!("episode {i} ({}): attributes are not typed JSON: {err}", e.name));
                 }
             }
-            Ok(m) => report(format!("episode {i}: marker says {} with {} steps, index says {} with {}", m.name, m.num_steps, e.name, e.num_steps)),
+            Ok(m) => report(format!(
+                "episode {i}: marker says {} with {} steps, index says {} with {}",
+                m.name, m.num_steps, e.name, e.num_steps
+            )),
             Err(err) => report(err.to_string()),
         }
         // Every channel has exactly one well-formed message per step; values are finite.
@@ -178,7 +189,12 @@ pub fn validate(f: &PreparedFile, limit: usize) -> Vec<String> {
                 for (k, a) in f.keys().iter().zip(&arrays) {
                     if let Some(j) = a.first_non_finite() {
                         let row = k.shape.iter().product::<usize>().max(1);
-                        report(format!("{}: NaN or infinite value at step {} of episode {i} ({})", k.topic, j / row, e.name));
+                        report(format!(
+                            "{}: NaN or infinite value at step {} of episode {i} ({})",
+                            k.topic,
+                            j / row,
+                            e.name
+                        ));
                     }
                 }
             }

@@ -8,9 +8,9 @@ use std::path::{Path, PathBuf};
 use sha2::{Digest, Sha256};
 
 use crate::format::attrs::{Attr, AttrMap};
+use crate::format::meta;
 use crate::format::reader::PreparedFile;
 use crate::format::writer::{PreparedWriter, WriteError, WriterOptions};
-use crate::format::meta;
 use crate::libero::{self, LiberoError};
 
 /// The input formats `convert` reads. A closed enum: adding one is a compile error at
@@ -46,9 +46,17 @@ pub struct ConvertOptions {
 
 #[derive(Debug)]
 pub enum Outcome {
-    Written { output: PathBuf, episodes: usize, steps: usize, input_bytes: u64, output_bytes: u64 },
+    Written {
+        output: PathBuf,
+        episodes: usize,
+        steps: usize,
+        input_bytes: u64,
+        output_bytes: u64,
+    },
     /// The output exists and was converted from this very source by this format version.
-    UpToDate { output: PathBuf },
+    UpToDate {
+        output: PathBuf,
+    },
 }
 
 #[derive(Debug, thiserror::Error)]
@@ -89,17 +97,27 @@ fn attrs_record(map: &AttrMap) -> BTreeMap<String, String> {
 }
 
 /// Converts one source file into `out_dir`. `progress` receives input bytes as they are done.
-pub fn convert_file(input: &Path, out_dir: &Path, opts: &ConvertOptions, progress: &(dyn Fn(u64) + Sync)) -> Result<Outcome, ConvertError> {
+pub fn convert_file(
+    input: &Path,
+    out_dir: &Path,
+    opts: &ConvertOptions,
+    progress: &(dyn Fn(u64) + Sync),
+) -> Result<Outcome, ConvertError> {
     match SourceFormat::detect(input) {
         Some(SourceFormat::LiberoHdf5) | None => convert_libero(input, out_dir, opts, progress),
     }
 }
 
-fn convert_libero(input: &Path, out_dir: &Path, opts: &ConvertOptions, progress: &(dyn Fn(u64) + Sync)) -> Result<Outcome, ConvertError> {
+fn convert_libero(
+    input: &Path,
+    out_dir: &Path,
+    opts: &ConvertOptions,
+    progress: &(dyn Fn(u64) + Sync),
+) -> Result<Outcome, ConvertError> {
     let plan = libero::plan(input)?;
-    let sha = sha256_file(input).map_err(|e| ConvertError::Read(input.into(), e))?;
     let output = out_dir.join(output_name(input));
     if output.exists() {
+        let sha = sha256_file(input).map_err(|e| ConvertError::Read(input.into(), e))?;
         let same = PreparedFile::open(&output).ok().is_some_and(|f| f.info().get("source_sha256") == Some(&sha));
         if same && !opts.overwrite {
             progress(plan.data_bytes);
@@ -118,19 +136,40 @@ fn convert_libero(input: &Path, out_dir: &Path, opts: &ConvertOptions, progress:
     let (tmp_file, tmp_path) = tmp.into_parts();
     let source = libero::Source::open(&plan)?;
     let w = BufWriter::with_capacity(1 << 20, tmp_file);
-    let mut writer = PreparedWriter::new(w, plan.keys.clone(), plan.control_rate_hz, &plan.image_convention, &opts.writer)
-        .map_err(|e| werr(e.to_string()))?;
-    let mut steps = 0;
-    for demo in &plan.demos {
-        let arrays = source.read_demo(&plan, demo)?;
-        let bytes: u64 = arrays.iter().map(|a| a.data.len() as u64).sum();
-        writer.write_episode(&demo.name, &demo.attrs, &arrays).map_err(|e| match e {
-            WriteError::Data { key, msg } => werr(format!("{key}: {msg}")),
-            other => werr(other.to_string()),
-        })?;
-        steps += demo.num_steps;
-        progress(bytes);
-    }
+    let mut writer =
+        PreparedWriter::new(w, plan.keys.clone(), plan.control_rate_hz, &plan.image_convention, &opts.writer)
+            .map_err(|e| werr(e.to_string()))?;
+    // Three stages at once: hashing the source, reading demos, and encoding plus
+    // compressing them here. At most two demos wait between reading and writing.
+    let (steps, sha) = std::thread::scope(|scope| -> Result<(usize, String), ConvertError> {
+        let hasher = scope.spawn(|| sha256_file(input));
+        let (tx, rx) = std::sync::mpsc::sync_channel(2);
+        let plan = &plan;
+        let source = &source;
+        let reader = scope.spawn(move || {
+            for demo in &plan.demos {
+                let r = source.read_demo(plan, demo);
+                let failed = r.is_err();
+                if tx.send((demo, r)).is_err() || failed {
+                    break;
+                }
+            }
+        });
+        let mut steps = 0;
+        for (demo, arrays) in rx {
+            let arrays = arrays?;
+            let bytes: u64 = arrays.iter().map(|a| a.data.len() as u64).sum();
+            writer.write_episode(&demo.name, &demo.attrs, &arrays).map_err(|e| match e {
+                WriteError::Data { key, msg } => werr(format!("{key}: {msg}")),
+                other => werr(other.to_string()),
+            })?;
+            steps += demo.num_steps;
+            progress(bytes);
+        }
+        reader.join().map_err(|_| werr("reader thread panicked".into()))?;
+        let sha = hasher.join().map_err(|_| werr("hashing thread panicked".into()))?;
+        Ok((steps, sha.map_err(|e| ConvertError::Read(input.into(), e))?))
+    })?;
     let file_name = input.file_name().and_then(|s| s.to_str()).unwrap_or("").to_string();
     let mut info = BTreeMap::from([
         ("source_format".to_string(), SourceFormat::LiberoHdf5.name().to_string()),

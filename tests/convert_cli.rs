@@ -1,4 +1,5 @@
 //! `dmpel-data` through the real binary: round trip, outputs, exit codes, bad input.
+#![allow(clippy::unwrap_used)] // tests: a panic is the failure report
 
 mod common;
 
@@ -175,7 +176,11 @@ fn inspect_reports_counts_and_compression() {
 fn bad_inputs_fail_cleanly_with_no_partial_output() {
     type Mutate = fn(&mut Fixture);
     let cases: Vec<(&str, Mutate, &str)> = vec![
-        ("missing key", |f| f.demo_mut(1).remove("obs/joint_states"), "data/demo_1/obs/joint_states: missing required dataset"),
+        (
+            "missing key",
+            |f| f.demo_mut(1).remove("obs/joint_states"),
+            "data/demo_1/obs/joint_states: missing required dataset",
+        ),
         (
             "length mismatch",
             |f| {
@@ -220,7 +225,11 @@ fn bad_inputs_fail_cleanly_with_no_partial_output() {
             },
             "data/demo_1: is an empty demonstration",
         ),
-        ("no instruction", |f| f.data_attrs.retain(|(k, _)| k != "problem_info"), "data@problem_info: missing string attribute"),
+        (
+            "no instruction",
+            |f| f.data_attrs.retain(|(k, _)| k != "problem_info"),
+            "data@problem_info: missing string attribute",
+        ),
     ];
     for (what, mutate, want) in cases {
         let tmp = tempfile::tempdir().expect("tmp");
@@ -249,8 +258,11 @@ fn unreadable_files_are_named_and_a_folder_with_one_bad_file_exits_3() {
     std::fs::write(inputs.join("truncated_demo.hdf5"), &bytes[..bytes.len() / 2]).expect("write");
     std::fs::remove_file(inputs.join("full_demo.hdf5")).expect("rm");
     std::fs::write(inputs.join("garbage_demo.hdf5"), b"not an hdf5 file at all").expect("write");
-    std::fs::write(inputs.join("lfs_demo.hdf5"), "version https://git-lfs.github.com/spec/v1\noid sha256:abc\nsize 123\n")
-        .expect("write");
+    std::fs::write(
+        inputs.join("lfs_demo.hdf5"),
+        "version https://git-lfs.github.com/spec/v1\noid sha256:abc\nsize 123\n",
+    )
+    .expect("write");
     let out = tmp.path().join("out");
     let o = run(&["convert", inputs.to_str().unwrap(), "-o", out.to_str().unwrap()]);
     let err = stderr(&o);
@@ -284,7 +296,9 @@ fn validate_rejects_a_damaged_file() {
     let tmp = tempfile::tempdir().expect("tmp");
     let src = fixture_file(tmp.path(), &libero_fixture(2, 10, 8));
     let out = tmp.path().join("p");
-    assert!(run(&["convert", src.to_str().unwrap(), "-o", out.to_str().unwrap(), "--compression", "none"]).status.success());
+    assert!(run(&["convert", src.to_str().unwrap(), "-o", out.to_str().unwrap(), "--compression", "none"])
+        .status
+        .success());
     let mcap = out.join(format!("{}_demo.mcap", task_name()));
     // flip bytes inside the first chunk's data: the chunk CRC no longer matches
     let mut bytes = std::fs::read(&mcap).expect("read");

@@ -48,11 +48,8 @@ impl Attr {
             DType::Int64 => a.data.chunks_exact(8).map(|c| Value::from(i64::from_le_bytes(arr8(c)))).collect(),
             _ => a.to_f64().into_iter().map(|v| Value::from(v as i64)).collect(),
         };
-        let value = if a.shape.is_empty() {
-            values.into_iter().next().unwrap_or(Value::Null)
-        } else {
-            Value::Array(values)
-        };
+        let value =
+            if a.shape.is_empty() { values.into_iter().next().unwrap_or(Value::Null) } else { Value::Array(values) };
         Ok(Attr::Numeric(NumericAttr { dtype: a.dtype, shape: a.shape.clone(), value }))
     }
 
@@ -125,7 +122,7 @@ mod tests {
 
     #[test]
     fn numeric_attrs_round_trip_exactly() {
-        let tricky = [0.1, 1.0 / 3.0, -2.5e-300, 123456789.123456789, f64::MIN_POSITIVE];
+        let tricky = [0.1, 1.0 / 3.0, -2.5e-300, 123456789.12345679, f64::MIN_POSITIVE];
         let arrays = [
             Array::new(DType::Float64, vec![5], f64s(&tricky)),
             Array::new(DType::Int64, vec![], i64::MIN.to_le_bytes().to_vec()),

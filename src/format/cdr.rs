@@ -149,7 +149,7 @@ impl<'a> CdrReader<'a> {
 
     pub fn u32_seq(&mut self) -> Result<Vec<u32>, CdrError> {
         let n = self.u32()? as usize;
-        let b = self.take(n.checked_mul(4).unwrap_or(usize::MAX))?;
+        let b = self.take(n.saturating_mul(4))?;
         Ok(b.chunks_exact(4).map(|c| u32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect())
     }
 
@@ -159,7 +159,7 @@ impl<'a> CdrReader<'a> {
         if n > 0 {
             self.align(elem_size);
         }
-        self.take(n.checked_mul(elem_size).unwrap_or(usize::MAX))
+        self.take(n.saturating_mul(elem_size))
     }
 
     /// Fails unless every byte was consumed (up to CDR's final padding to 4).

@@ -106,9 +106,7 @@ impl Array {
     pub fn to_f32(&self) -> Vec<f32> {
         match self.dtype {
             DType::Float32 => le_chunks::<4>(&self.data).map(f32::from_le_bytes).collect(),
-            DType::Float64 => le_chunks::<8>(&self.data)
-                .map(|b| f64::from_le_bytes(b) as f32)
-                .collect(),
+            DType::Float64 => le_chunks::<8>(&self.data).map(|b| f64::from_le_bytes(b) as f32).collect(),
             _ => self.to_f64().into_iter().map(|v| v as f32).collect(),
         }
     }

@@ -71,7 +71,10 @@ impl KeySpec {
     pub fn message_kind(&self) -> MessageKind {
         if self.dtype == DType::Uint8 && self.shape.len() == 3 && self.shape[2] == 3 {
             MessageKind::Image
-        } else if self.dtype == DType::Float64 && self.shape.len() == 1 && joint_names(&self.key, self.shape[0]).is_some() {
+        } else if self.dtype == DType::Float64
+            && self.shape.len() == 1
+            && joint_names(&self.key, self.shape[0]).is_some()
+        {
             MessageKind::JointState
         } else {
             MessageKind::Array(self.dtype)
@@ -106,10 +109,8 @@ pub fn joint_names(key: &str, len: usize) -> Option<Vec<String>> {
 
 /// `/` + the key, with characters outside `[A-Za-z0-9_/]` replaced by `_`.
 pub fn topic_for_key(key: &str) -> String {
-    let clean: String = key
-        .chars()
-        .map(|c| if c.is_ascii_alphanumeric() || c == '_' || c == '/' { c } else { '_' })
-        .collect();
+    let clean: String =
+        key.chars().map(|c| if c.is_ascii_alphanumeric() || c == '_' || c == '/' { c } else { '_' }).collect();
     format!("/{}", clean.trim_start_matches('/'))
 }
 
@@ -130,7 +131,10 @@ mod tests {
     #[test]
     fn keys_map_to_kinds_and_topics() {
         let img = KeySpec::new("obs/agentview_rgb", DType::Uint8, vec![128, 128, 3]);
-        assert_eq!((img.message_kind(), img.topic.as_str(), img.frame_id()), (MessageKind::Image, "/obs/agentview_rgb", "agentview"));
+        assert_eq!(
+            (img.message_kind(), img.topic.as_str(), img.frame_id()),
+            (MessageKind::Image, "/obs/agentview_rgb", "agentview")
+        );
         let js = KeySpec::new("obs/joint_states", DType::Float64, vec![7]);
         assert_eq!(js.message_kind(), MessageKind::JointState);
         let js32 = KeySpec::new("obs/joint_states", DType::Float32, vec![7]);

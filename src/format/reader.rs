@@ -76,14 +76,19 @@ impl PreparedFile {
                 .map(String::as_str)
                 .ok_or_else(|| fmt(format!("missing metadata record `{name}`")))
         };
-        let keys: Vec<KeySpec> =
-            serde_json::from_str(json_record(meta::KEYS)?).map_err(|e| fmt(format!("metadata `{}`: {e}", meta::KEYS)))?;
+        let keys: Vec<KeySpec> = serde_json::from_str(json_record(meta::KEYS)?)
+            .map_err(|e| fmt(format!("metadata `{}`: {e}", meta::KEYS)))?;
         let episodes: Vec<EpisodeInfo> = serde_json::from_str(json_record(meta::EPISODES)?)
             .map_err(|e| fmt(format!("metadata `{}`: {e}", meta::EPISODES)))?;
         let by_topic: HashMap<&str, u16> = summary.channels.values().map(|c| (c.topic.as_str(), c.id)).collect();
         let key_channels = keys
             .iter()
-            .map(|k| by_topic.get(k.topic.as_str()).copied().ok_or_else(|| fmt(format!("no channel for key `{}` (topic {})", k.key, k.topic))))
+            .map(|k| {
+                by_topic
+                    .get(k.topic.as_str())
+                    .copied()
+                    .ok_or_else(|| fmt(format!("no channel for key `{}` (topic {})", k.key, k.topic)))
+            })
             .collect::<Result<Vec<_>, _>>()?;
         let episode_channel =
             by_topic.get(EPISODE_TOPIC).copied().ok_or_else(|| fmt(format!("no channel {EPISODE_TOPIC}")))?;
@@ -141,7 +146,9 @@ impl PreparedFile {
     }
 
     fn episode(&self, ep: usize) -> Result<&EpisodeInfo, ReadError> {
-        self.episodes.get(ep).ok_or_else(|| self.err(format!("episode {ep} out of range ({} episodes)", self.episodes.len())))
+        self.episodes
+            .get(ep)
+            .ok_or_else(|| self.err(format!("episode {ep} out of range ({} episodes)", self.episodes.len())))
     }
 
     fn key_index(&self, key: &str) -> Result<usize, ReadError> {
@@ -171,7 +178,8 @@ impl PreparedFile {
             for m in self.summary.stream_chunk(&self.mmap, c).map_err(|e| ReadError::Mcap(self.path.clone(), e))? {
                 let m = m.map_err(|e| ReadError::Mcap(self.path.clone(), e))?;
                 if m.channel.id == self.episode_channel && m.log_time == info.start_ns {
-                    let (_, marker) = msgs::decode_episode(&m.data).map_err(|e| self.err(format!("{EPISODE_TOPIC}: {e}")))?;
+                    let (_, marker) =
+                        msgs::decode_episode(&m.data).map_err(|e| self.err(format!("{EPISODE_TOPIC}: {e}")))?;
                     return Ok(marker);
                 }
             }
@@ -216,11 +224,22 @@ impl PreparedFile {
                 let i = ((m.log_time - info.start_ns) as f64 / period).round() as usize;
                 let where_ = || format!("{} step {i} of episode {ep} ({})", spec.topic, info.name);
                 if step_time_ns(info.start_ns, i, self.rate_hz) != m.log_time {
-                    return Err(self.err(format!("{}: log_time {} is off the {} Hz timeline", where_(), m.log_time, self.rate_hz)));
+                    return Err(self.err(format!(
+                        "{}: log_time {} is off the {} Hz timeline",
+                        where_(),
+                        m.log_time,
+                        self.rate_hz
+                    )));
                 }
-                let step = msgs::decode_step(kind_of(spec), &m.data).map_err(|e| self.err(format!("{}: {e}", where_())))?;
+                let step =
+                    msgs::decode_step(kind_of(spec), &m.data).map_err(|e| self.err(format!("{}: {e}", where_())))?;
                 if step.shape != spec.shape {
-                    return Err(self.err(format!("{}: shape {:?}, channel declares {:?}", where_(), step.shape, spec.shape)));
+                    return Err(self.err(format!(
+                        "{}: shape {:?}, channel declares {:?}",
+                        where_(),
+                        step.shape,
+                        spec.shape
+                    )));
                 }
                 if seen[j][i] {
                     return Err(self.err(format!("{}: duplicate message", where_())));
@@ -246,7 +265,15 @@ impl PreparedFile {
 
     /// Fixed-length windows over every episode in order, one episode in memory at a time.
     pub fn windows<'a>(&'a self, keys: &[&str], spec: WindowSpec) -> Windows<'a> {
-        Windows { file: self, keys: keys.iter().map(|s| s.to_string()).collect(), spec, ep: 0, current: None, start: 0, failed: false }
+        Windows {
+            file: self,
+            keys: keys.iter().map(|s| s.to_string()).collect(),
+            spec,
+            ep: 0,
+            current: None,
+            start: 0,
+            failed: false,
+        }
     }
 }
 
@@ -333,7 +360,7 @@ impl Iterator for Windows<'_> {
 
 /// Rows [start, start+len) of `a` (n rows), the last row repeated past the end.
 fn cut(a: &Array, start: usize, len: usize, n: usize) -> Array {
-    let rb = if n == 0 { 0 } else { a.data.len() / n };
+    let rb = a.data.len().checked_div(n).unwrap_or(0);
     let mut data = Vec::with_capacity(len * rb);
     for i in start..start + len {
         let r = i.min(n - 1);

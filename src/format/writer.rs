@@ -58,7 +58,13 @@ pub struct PreparedWriter<W: Write + Seek> {
 }
 
 impl<W: Write + Seek> PreparedWriter<W> {
-    pub fn new(w: W, keys: Vec<KeySpec>, rate_hz: f64, image_convention: &str, opts: &WriterOptions) -> Result<Self, WriteError> {
+    pub fn new(
+        w: W,
+        keys: Vec<KeySpec>,
+        rate_hz: f64,
+        image_convention: &str,
+        opts: &WriterOptions,
+    ) -> Result<Self, WriteError> {
         let compression = match opts.compression {
             Compression::Zstd => Some(mcap::Compression::Zstd),
             Compression::Lz4 => Some(mcap::Compression::Lz4),
@@ -113,7 +119,8 @@ impl<W: Write + Seek> PreparedWriter<W> {
 
     fn message(&mut self, channel_id: u16, time: u64, data: &[u8]) -> Result<(), WriteError> {
         self.sequence = self.sequence.wrapping_add(1);
-        let header = mcap::records::MessageHeader { channel_id, sequence: self.sequence, log_time: time, publish_time: time };
+        let header =
+            mcap::records::MessageHeader { channel_id, sequence: self.sequence, log_time: time, publish_time: time };
         self.mcap.write_to_known_channel(&header, data)?;
         Ok(())
     }
@@ -121,7 +128,9 @@ impl<W: Write + Seek> PreparedWriter<W> {
     fn encode(&self, k: usize, time: u64, row: &[u8]) -> Vec<u8> {
         let spec = &self.keys[k];
         match spec.message_kind() {
-            MessageKind::Image => msgs::encode_image(time, spec.frame_id(), spec.shape[0] as u32, spec.shape[1] as u32, row),
+            MessageKind::Image => {
+                msgs::encode_image(time, spec.frame_id(), spec.shape[0] as u32, spec.shape[1] as u32, row)
+            }
             MessageKind::JointState => {
                 let names: Vec<&str> = self.joint_names[k].iter().map(String::as_str).collect();
                 msgs::encode_joint_state(time, &names, row)
@@ -144,7 +153,10 @@ impl<W: Write + Seek> PreparedWriter<W> {
             }
         }
         if arrays.len() != self.keys.len() {
-            return Err(WriteError::Data { key: name.into(), msg: format!("{} arrays for {} keys", arrays.len(), self.keys.len()) });
+            return Err(WriteError::Data {
+                key: name.into(),
+                msg: format!("{} arrays for {} keys", arrays.len(), self.keys.len()),
+            });
         }
         let start = self.next_start_ns;
         let index = self.episodes.len();
@@ -189,7 +201,11 @@ impl<W: Write + Seek> PreparedWriter<W> {
 
     /// Writes the metadata records and the summary; returns the inner writer.
     /// `info` is completed with the format's own fields.
-    pub fn finish(mut self, mut info: BTreeMap<String, String>, extra: Vec<(String, BTreeMap<String, String>)>) -> Result<W, WriteError> {
+    pub fn finish(
+        mut self,
+        mut info: BTreeMap<String, String>,
+        extra: Vec<(String, BTreeMap<String, String>)>,
+    ) -> Result<W, WriteError> {
         info.insert("format".into(), "dmpel.episodes".into());
         info.insert("format_version".into(), super::FORMAT_VERSION.into());
         info.insert("tool".into(), TOOL.into());

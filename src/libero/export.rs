@@ -23,9 +23,12 @@ fn attr_map(file: &PreparedFile, name: &str) -> Result<AttrMap, ExportError> {
     let Some(m) = file.metadata(name) else { return Ok(AttrMap::new()) };
     m.iter()
         .map(|(k, v)| {
-            serde_json::from_str::<Attr>(v)
-                .map(|a| (k.clone(), a))
-                .map_err(|e| ExportError::Read(ReadError::Format(file.path().into(), format!("metadata `{name}`, attribute `{k}`: {e}"))))
+            serde_json::from_str::<Attr>(v).map(|a| (k.clone(), a)).map_err(|e| {
+                ExportError::Read(ReadError::Format(
+                    file.path().into(),
+                    format!("metadata `{name}`, attribute `{k}`: {e}"),
+                ))
+            })
         })
         .collect()
 }
@@ -36,11 +39,19 @@ fn write_attrs(loc: &hdf5::Location, map: &AttrMap) -> Result<(), String> {
         match a {
             Attr::Utf8 { value } => {
                 let v = VarLenUnicode::from_str(value).map_err(|err| format!("attribute `{name}`: {err}"))?;
-                loc.new_attr::<VarLenUnicode>().shape(()).create(name.as_str()).and_then(|x| x.write_scalar(&v)).map_err(e)?;
+                loc.new_attr::<VarLenUnicode>()
+                    .shape(())
+                    .create(name.as_str())
+                    .and_then(|x| x.write_scalar(&v))
+                    .map_err(e)?;
             }
             Attr::Ascii { value } => {
                 let v = VarLenAscii::from_ascii(value).map_err(|err| format!("attribute `{name}`: {err}"))?;
-                loc.new_attr::<VarLenAscii>().shape(()).create(name.as_str()).and_then(|x| x.write_scalar(&v)).map_err(e)?;
+                loc.new_attr::<VarLenAscii>()
+                    .shape(())
+                    .create(name.as_str())
+                    .and_then(|x| x.write_scalar(&v))
+                    .map_err(e)?;
             }
             Attr::Numeric(_) => {
                 let arr = a.to_array().map_err(|err| format!("attribute `{name}`: {err}"))?.ok_or("unreachable")?;
@@ -55,16 +66,46 @@ fn write_attrs(loc: &hdf5::Location, map: &AttrMap) -> Result<(), String> {
 macro_rules! by_dtype {
     ($dtype:expr, $t:ident => $body:expr) => {
         match $dtype {
-            DType::Uint8 => { type $t = u8; $body }
-            DType::Int8 => { type $t = i8; $body }
-            DType::Uint16 => { type $t = u16; $body }
-            DType::Int16 => { type $t = i16; $body }
-            DType::Uint32 => { type $t = u32; $body }
-            DType::Int32 => { type $t = i32; $body }
-            DType::Uint64 => { type $t = u64; $body }
-            DType::Int64 => { type $t = i64; $body }
-            DType::Float32 => { type $t = f32; $body }
-            DType::Float64 => { type $t = f64; $body }
+            DType::Uint8 => {
+                type $t = u8;
+                $body
+            }
+            DType::Int8 => {
+                type $t = i8;
+                $body
+            }
+            DType::Uint16 => {
+                type $t = u16;
+                $body
+            }
+            DType::Int16 => {
+                type $t = i16;
+                $body
+            }
+            DType::Uint32 => {
+                type $t = u32;
+                $body
+            }
+            DType::Int32 => {
+                type $t = i32;
+                $body
+            }
+            DType::Uint64 => {
+                type $t = u64;
+                $body
+            }
+            DType::Int64 => {
+                type $t = i64;
+                $body
+            }
+            DType::Float32 => {
+                type $t = f32;
+                $body
+            }
+            DType::Float64 => {
+                type $t = f64;
+                $body
+            }
         }
     };
 }
@@ -80,15 +121,29 @@ fn write_raw(c: &hdf5::Container, a: &Array) -> hdf5::Result<()> {
     })
 }
 
-fn group_for<'g>(root: &hdf5::Group, path: &str, cache: &'g mut Vec<(String, hdf5::Group)>) -> hdf5::Result<&'g hdf5::Group> {
+fn group_for<'g>(
+    root: &hdf5::Group,
+    path: &str,
+    cache: &'g mut Vec<(String, hdf5::Group)>,
+) -> hdf5::Result<&'g hdf5::Group> {
     if let Some(i) = cache.iter().position(|(p, _)| p == path) {
         return Ok(&cache[i].1);
     }
     let g = match path.rsplit_once('/') {
-        None => if root.link_exists(path) { root.group(path)? } else { root.create_group(path)? },
+        None => {
+            if root.link_exists(path) {
+                root.group(path)?
+            } else {
+                root.create_group(path)?
+            }
+        }
         Some((parent, leaf)) => {
             let p = group_for(root, parent, cache)?.clone();
-            if p.link_exists(leaf) { p.group(leaf)? } else { p.create_group(leaf)? }
+            if p.link_exists(leaf) {
+                p.group(leaf)?
+            } else {
+                p.create_group(leaf)?
+            }
         }
     };
     cache.push((path.to_string(), g));

@@ -137,7 +137,11 @@ fn read_attrs(path: &Path, loc: &hdf5::Location, object: &str) -> Result<AttrMap
         let a = loc.attr(&name).map_err(|e| err(e.to_string()))?;
         let desc = a.dtype().and_then(|t| t.to_descriptor()).map_err(|e| err(format!("unreadable type: {e}")))?;
         let scalar_only = |what: &str| -> Result<(), LiberoError> {
-            if a.is_scalar() { Ok(()) } else { Err(err(format!("{what} arrays are not supported, only scalars"))) }
+            if a.is_scalar() {
+                Ok(())
+            } else {
+                Err(err(format!("{what} arrays are not supported, only scalars")))
+            }
         };
         let attr = match &desc {
             TypeDescriptor::VarLenUnicode => {
@@ -184,7 +188,8 @@ pub fn plan(path: &Path) -> Result<Plan, LiberoError> {
             return Err(key_err(path, &m, "unexpected top-level member (a LIBERO file holds only `data`)"));
         }
     }
-    let data = file.group("data").map_err(|_| key_err(path, "data", "missing group (not a LIBERO demonstration file)"))?;
+    let data =
+        file.group("data").map_err(|_| key_err(path, "data", "missing group (not a LIBERO demonstration file)"))?;
     let data_attrs = read_attrs(path, &data, "data")?;
     let problem = data_attrs
         .get("problem_info")
@@ -230,8 +235,12 @@ pub fn plan(path: &Path) -> Result<Plan, LiberoError> {
         let mut demo_keys = Vec::with_capacity(found.len());
         for (key, ds) in &found {
             let full = format!("data/{name}/{key}");
-            let desc = ds.dtype().and_then(|t| t.to_descriptor()).map_err(|e| key_err(path, &full, format!("unreadable type: {e}")))?;
-            let dtype = dtype_of(&desc).ok_or_else(|| key_err(path, &full, format!("unsupported dtype {}", describe(&desc))))?;
+            let desc = ds
+                .dtype()
+                .and_then(|t| t.to_descriptor())
+                .map_err(|e| key_err(path, &full, format!("unreadable type: {e}")))?;
+            let dtype = dtype_of(&desc)
+                .ok_or_else(|| key_err(path, &full, format!("unsupported dtype {}", describe(&desc))))?;
             let shape = ds.shape();
             let Some((&n, row)) = shape.split_first() else {
                 return Err(key_err(path, &full, "is a scalar; expected one row per step"));
@@ -248,14 +257,18 @@ pub fn plan(path: &Path) -> Result<Plan, LiberoError> {
                     Class::Float => dtype.is_float(),
                     Class::Uint8 => dtype == DType::Uint8,
                 };
-                let shape_ok = row.len() == want.len() && row.iter().zip(want.iter()).all(|(&d, w)| w.is_none_or(|w| w == d));
+                let shape_ok =
+                    row.len() == want.len() && row.iter().zip(want.iter()).all(|(&d, w)| w.is_none_or(|w| w == d));
                 if !class_ok || !shape_ok {
                     let want_s: Vec<String> = want.iter().map(|w| w.map_or("*".into(), |d| d.to_string())).collect();
                     let cls = if *class == Class::Float { "float" } else { "uint8" };
                     return Err(key_err(
                         path,
                         &full,
-                        format!("expected {cls} array of shape (steps, {}), found {dtype} {shape:?}", want_s.join(", ")),
+                        format!(
+                            "expected {cls} array of shape (steps, {}), found {dtype} {shape:?}",
+                            want_s.join(", ")
+                        ),
                     ));
                 }
             }
@@ -274,7 +287,11 @@ pub fn plan(path: &Path) -> Result<Plan, LiberoError> {
         if let Some(a) = attrs.get("num_samples") {
             let ns = a.to_array().ok().flatten().map(|a| a.to_f64());
             if ns.as_deref() != Some(&[num_steps as f64][..]) {
-                return Err(key_err(path, format!("data/{name}@num_samples"), format!("disagrees with the {num_steps} steps of its arrays")));
+                return Err(key_err(
+                    path,
+                    format!("data/{name}@num_samples"),
+                    format!("disagrees with the {num_steps} steps of its arrays"),
+                ));
             }
         }
         if demos.is_empty() {
@@ -292,7 +309,18 @@ pub fn plan(path: &Path) -> Result<Plan, LiberoError> {
     }
     let task = path.file_stem().and_then(|s| s.to_str()).unwrap_or("task");
     let task = task.strip_suffix("_demo").unwrap_or(task).to_string();
-    Ok(Plan { path: path.into(), task, language_instruction, control_rate_hz, image_convention, root_attrs, data_attrs, keys, demos, data_bytes })
+    Ok(Plan {
+        path: path.into(),
+        task,
+        language_instruction,
+        control_rate_hz,
+        image_convention,
+        root_attrs,
+        data_attrs,
+        keys,
+        demos,
+        data_bytes,
+    })
 }
 
 fn first_line(s: &str) -> String {
@@ -330,7 +358,8 @@ pub struct Source {
 
 impl Source {
     pub fn open(plan: &Plan) -> Result<Source, LiberoError> {
-        let file = hdf5::File::open(&plan.path).map_err(|e| LiberoError::Open(plan.path.clone(), first_line(&e.to_string())))?;
+        let file = hdf5::File::open(&plan.path)
+            .map_err(|e| LiberoError::Open(plan.path.clone(), first_line(&e.to_string())))?;
         Ok(Source { file })
     }
 
@@ -340,7 +369,8 @@ impl Source {
         for k in &plan.keys {
             let full = format!("data/{}/{}", demo.name, k.key);
             let ds = self.file.dataset(&full).map_err(|e| key_err(&plan.path, &full, e.to_string()))?;
-            let data = read_bytes(&ds, k.dtype).map_err(|e| key_err(&plan.path, &full, format!("cannot read: {}", first_line(&e.to_string()))))?;
+            let data = read_bytes(&ds, k.dtype)
+                .map_err(|e| key_err(&plan.path, &full, format!("cannot read: {}", first_line(&e.to_string()))))?;
             let mut shape = vec![demo.num_steps];
             shape.extend_from_slice(&k.shape);
             let a = Array::new(k.dtype, shape, data);

@@ -123,7 +123,9 @@ fn write_attr(loc: &hdf5::Location, name: &str, a: &A) {
             loc.new_attr::<VarLenUnicode>().shape(()).create(name).expect("attr").write_scalar(&v).expect("write");
         }
         A::I64(v) => loc.new_attr::<i64>().shape(()).create(name).expect("attr").write_scalar(v).expect("write"),
-        A::F64s(v) => loc.new_attr::<f64>().shape(v.len()).create(name).expect("attr").write_raw(v.as_slice()).expect("write"),
+        A::F64s(v) => {
+            loc.new_attr::<f64>().shape(v.len()).create(name).expect("attr").write_raw(v.as_slice()).expect("write")
+        }
     }
 }
 

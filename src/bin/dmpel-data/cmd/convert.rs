@@ -39,16 +39,27 @@ pub fn run(a: Args) -> anyhow::Result<Outcome> {
     let mut names: BTreeMap<String, &PathBuf> = BTreeMap::new();
     for p in &inputs {
         if let Some(prev) = names.insert(output_name(p), p) {
-            return Err(UsageError(format!("{} and {} would both be written as {}", prev.display(), p.display(), output_name(p))).into());
+            return Err(UsageError(format!(
+                "{} and {} would both be written as {}",
+                prev.display(),
+                p.display(),
+                output_name(p)
+            ))
+            .into());
         }
     }
-    std::fs::create_dir_all(&a.output).with_context(|| format!("cannot create output folder {}", a.output.display()))?;
+    std::fs::create_dir_all(&a.output)
+        .with_context(|| format!("cannot create output folder {}", a.output.display()))?;
     let cores = std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1);
     let jobs = a.jobs.unwrap_or(cores).clamp(1, inputs.len().max(1));
     // Cores left over by file-level parallelism compress chunks in zstd's worker threads.
     let zstd_threads = (cores / jobs).max(1) as u32;
     let opts = ConvertOptions {
-        writer: WriterOptions { compression: a.compression, chunk_size: a.chunk_size, compression_threads: zstd_threads },
+        writer: WriterOptions {
+            compression: a.compression,
+            chunk_size: a.chunk_size,
+            compression_threads: zstd_threads,
+        },
         overwrite: a.overwrite,
     };
     let sizes: Vec<u64> = inputs.iter().map(|p| std::fs::metadata(p).map(|m| m.len()).unwrap_or(0)).collect();
@@ -101,7 +112,12 @@ pub fn run(a: Args) -> anyhow::Result<Outcome> {
     }
     let secs = started.elapsed().as_secs_f64();
     if inputs.len() > 1 {
-        println!("converted {} of {} files, {:.1} MiB in {secs:.1} s", inputs.len() - failed.len(), inputs.len(), mib(total_in));
+        println!(
+            "converted {} of {} files, {:.1} MiB in {secs:.1} s",
+            inputs.len() - failed.len(),
+            inputs.len(),
+            mib(total_in)
+        );
     }
     if failed.is_empty() {
         Ok(Outcome::Ok)

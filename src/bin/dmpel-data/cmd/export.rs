@@ -22,15 +22,21 @@ pub struct Args {
 
 pub fn run(a: Args) -> anyhow::Result<Outcome> {
     let inputs = collect_inputs(&a.inputs, &["mcap"])?;
-    std::fs::create_dir_all(&a.output).with_context(|| format!("cannot create output folder {}", a.output.display()))?;
+    std::fs::create_dir_all(&a.output)
+        .with_context(|| format!("cannot create output folder {}", a.output.display()))?;
     let mut failed = 0;
     for p in &inputs {
         let r = PreparedFile::open(p).map_err(anyhow::Error::from).and_then(|f| {
             let name = f.info().get("source_file").filter(|s| !s.is_empty() && !s.contains('/')).cloned();
-            let name = name.unwrap_or_else(|| format!("{}.hdf5", p.file_stem().and_then(|s| s.to_str()).unwrap_or("task")));
+            let name =
+                name.unwrap_or_else(|| format!("{}.hdf5", p.file_stem().and_then(|s| s.to_str()).unwrap_or("task")));
             let out = a.output.join(name);
             if out.exists() && !a.overwrite {
-                return Err(UsageError(format!("{}: already exists; hint: pass --overwrite to replace it", out.display())).into());
+                return Err(UsageError(format!(
+                    "{}: already exists; hint: pass --overwrite to replace it",
+                    out.display()
+                ))
+                .into());
             }
             export(&f, &out)?;
             Ok(out)

@@ -58,7 +58,8 @@ fn print_summary(r: &Inspection) {
     }
     println!("chunks");
     for g in &r.chunk_groups {
-        let what = if g.topics.len() == 1 { g.topics[0].clone() } else { format!("low-dim ({} topics)", g.topics.len()) };
+        let what =
+            if g.topics.len() == 1 { g.topics[0].clone() } else { format!("low-dim ({} topics)", g.topics.len()) };
         println!(
             "  {:<28} {:>5} chunks {:>9.2} MiB -> {:>8.2} MiB",
             what,
