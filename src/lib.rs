@@ -3,5 +3,6 @@
 
 pub mod check;
 pub mod convert;
+pub mod embed;
 pub mod format;
 pub mod libero;

@@ -2,7 +2,8 @@
 //! schemas) and their CDR encoders and decoders.
 //!
 //! Standard messages where they fit (`sensor_msgs/msg/Image`, `sensor_msgs/msg/JointState`),
-//! and our package `dmpel_msgs` for typed arrays and episode markers.
+//! and our package `dmpel_msgs` for typed arrays, half-precision arrays (embedding
+//! caches) and episode markers.
 
 use super::cdr::{CdrError, CdrReader, CdrWriter};
 use super::dtype::DType;
@@ -54,9 +55,19 @@ pub enum MessageKind {
     JointState,
     /// `dmpel_msgs/msg/<T>Array`: one row of a typed n-d array.
     Array(DType),
+    /// `dmpel_msgs/msg/Float16Array`: one row of IEEE-754 binary16 values, carried as
+    /// their bit patterns (ros2msg has no float16 primitive).
+    Float16Array,
     /// `dmpel_msgs/msg/Episode`.
     Episode,
 }
+
+const FLOAT16_ARRAY_DEF: &str = "# One row of IEEE-754 binary16 (half-precision) values: the array is (steps, *shape).
+# ros2msg has no float16 primitive, so data holds each value's 16-bit pattern.
+std_msgs/Header header
+uint32[] shape
+uint16[] data
+";
 
 impl MessageKind {
     pub fn schema_name(self) -> String {
@@ -64,6 +75,7 @@ impl MessageKind {
             MessageKind::Image => "sensor_msgs/msg/Image".into(),
             MessageKind::JointState => "sensor_msgs/msg/JointState".into(),
             MessageKind::Array(d) => format!("dmpel_msgs/msg/{}Array", array_type_stem(d)),
+            MessageKind::Float16Array => "dmpel_msgs/msg/Float16Array".into(),
             MessageKind::Episode => "dmpel_msgs/msg/Episode".into(),
         }
     }
@@ -73,6 +85,7 @@ impl MessageKind {
             "sensor_msgs/msg/Image" => Some(MessageKind::Image),
             "sensor_msgs/msg/JointState" => Some(MessageKind::JointState),
             "dmpel_msgs/msg/Episode" => Some(MessageKind::Episode),
+            "dmpel_msgs/msg/Float16Array" => Some(MessageKind::Float16Array),
             _ => {
                 let stem = name.strip_prefix("dmpel_msgs/msg/")?.strip_suffix("Array")?;
                 DType::ALL.into_iter().find(|&d| array_type_stem(d) == stem).map(MessageKind::Array)
@@ -86,6 +99,7 @@ impl MessageKind {
             MessageKind::Image => IMAGE_DEF.to_string(),
             MessageKind::JointState => JOINT_STATE_DEF.to_string(),
             MessageKind::Episode => EPISODE_DEF.to_string(),
+            MessageKind::Float16Array => FLOAT16_ARRAY_DEF.to_string(),
             MessageKind::Array(d) => format!(
                 "# One step of a source array: the source shape is (steps, *shape).\n\
                  std_msgs/Header header\nuint32[] shape\n{}[] data\n",
@@ -164,6 +178,17 @@ pub fn encode_array(stamp_ns: u64, dtype: DType, row_shape: &[usize], data_le: &
     w.finish()
 }
 
+/// A `dmpel_msgs/msg/Float16Array` message; `bits_le` holds the binary16 patterns,
+/// little-endian, in C order. `frame_id` names the camera for image embeddings.
+pub fn encode_f16_array(stamp_ns: u64, frame_id: &str, row_shape: &[usize], bits_le: &[u8]) -> Vec<u8> {
+    let mut w = CdrWriter::with_capacity(bits_le.len() + 32 + row_shape.len() * 4 + frame_id.len());
+    header(&mut w, stamp_ns, frame_id);
+    let shape: Vec<u32> = row_shape.iter().map(|&d| d as u32).collect();
+    w.u32_seq(&shape);
+    w.primitive_seq(2, bits_le);
+    w.finish()
+}
+
 /// The content of a `dmpel_msgs/msg/Episode` message.
 #[derive(Clone, Debug, PartialEq)]
 pub struct EpisodeMarker {
@@ -239,10 +264,11 @@ pub fn decode_step(kind: MessageKind, msg: &[u8]) -> Result<Step<'_>, StepError>
             }
             Step { stamp_ns, shape: vec![data.len() / 8], data }
         }
-        MessageKind::Array(d) => {
+        MessageKind::Array(_) | MessageKind::Float16Array => {
+            let size = if let MessageKind::Array(d) = kind { d.size() } else { 2 };
             let shape: Vec<usize> = r.u32_seq()?.into_iter().map(|v| v as usize).collect();
-            let data = r.primitive_seq(d.size())?;
-            if shape.iter().product::<usize>() * d.size() != data.len() {
+            let data = r.primitive_seq(size)?;
+            if shape.iter().product::<usize>() * size != data.len() {
                 return Err(StepError::Content(format!(
                     "array shape {shape:?} disagrees with its {} data bytes",
                     data.len()
@@ -264,7 +290,8 @@ mod tests {
 
     #[test]
     fn schema_names_round_trip() {
-        let mut kinds = vec![MessageKind::Image, MessageKind::JointState, MessageKind::Episode];
+        let mut kinds =
+            vec![MessageKind::Image, MessageKind::JointState, MessageKind::Episode, MessageKind::Float16Array];
         kinds.extend(DType::ALL.map(MessageKind::Array));
         for k in kinds {
             assert_eq!(MessageKind::from_schema_name(&k.schema_name()), Some(k));
@@ -291,6 +318,11 @@ mod tests {
         assert_eq!((s.stamp_ns, s.shape.clone(), s.data), (7, vec![2, 3], &data[..]));
         // the wrong element type does not decode cleanly
         assert!(decode_step(MessageKind::Array(DType::Float64), &m).is_err());
+
+        let bits: Vec<u8> = [0x3c00u16, 0xc000, 0x7bff].iter().flat_map(|v| v.to_le_bytes()).collect();
+        let m = encode_f16_array(9, "agentview", &[3], &bits);
+        let s = decode_step(MessageKind::Float16Array, &m).expect("f16 array");
+        assert_eq!((s.stamp_ns, s.shape.clone(), s.data), (9, vec![3], &bits[..]));
 
         let ep = EpisodeMarker { index: 3, name: "demo_3".into(), num_steps: 9, attributes: "{}".into() };
         assert_eq!(decode_episode(&encode_episode(11, &ep)).expect("episode"), (11, ep));

@@ -1,4 +1,5 @@
-//! `dmpel-data`: prepare datasets as MCAP (convert, export, inspect, validate).
+//! `dmpel-data`: prepare datasets as MCAP (convert, export, inspect, validate) and
+//! cache frozen embeddings of them (cache-embeddings).
 //!
 //! A thin main: one module per subcommand, one dispatch, and this file the only place
 //! that turns an outcome into an exit code (0 ok, 1 error, 2 bad arguments, 3 finished
@@ -23,6 +24,8 @@ enum Command {
     Convert(cmd::convert::Args),
     /// Export prepared MCAP files back to LIBERO HDF5
     Export(cmd::export::Args),
+    /// Compute frozen CLIP embeddings of prepared files into sidecar MCAP caches
+    CacheEmbeddings(cmd::cache_embeddings::Args),
     /// Summarise prepared MCAP files
     Inspect(cmd::inspect::Args),
     /// Check prepared MCAP files completely (structure, lengths, values, schemas)
@@ -45,6 +48,7 @@ fn dispatch(cli: Cli) -> anyhow::Result<Outcome> {
     match cli.command {
         Command::Convert(a) => cmd::convert::run(a),
         Command::Export(a) => cmd::export::run(a),
+        Command::CacheEmbeddings(a) => cmd::cache_embeddings::run(a),
         Command::Inspect(a) => cmd::inspect::run(a),
         Command::Validate(a) => cmd::validate::run(a),
     }

@@ -1,3 +1,4 @@
+pub mod cache_embeddings;
 pub mod convert;
 pub mod export;
 pub mod inspect;
@@ -8,7 +9,8 @@ use std::path::{Path, PathBuf};
 use crate::UsageError;
 
 /// Files named on the command line, folders searched (recursively, sorted) for files
-/// whose extension is one of `exts`.
+/// whose extension is one of `exts`. Embedding caches (`*.clip.mcap`) found in folders
+/// are not prepared files and are left out.
 pub fn collect_inputs(inputs: &[PathBuf], exts: &[&str]) -> Result<Vec<PathBuf>, UsageError> {
     let mut out = Vec::new();
     for p in inputs {
@@ -34,6 +36,9 @@ fn walk(dir: &Path, exts: &[&str], out: &mut Vec<PathBuf>) -> std::io::Result<()
         let name = p.file_name().and_then(|n| n.to_str()).unwrap_or("");
         if name.starts_with('.') {
             continue; // our own temporary files, and hidden files
+        }
+        if name.ends_with(".clip.mcap") {
+            continue; // embedding caches sitting next to their prepared files
         }
         if p.is_dir() {
             walk(&p, exts, out)?;
