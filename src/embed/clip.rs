@@ -352,16 +352,7 @@ pub fn bicubic_matrix(n_in: usize, n_out: usize) -> Vec<Vec<f32>> {
 /// The same with Keys' kernel parameter `a` (PIL's bicubic uses −0.5). Upsampling or
 /// downsampling without antialiasing.
 pub fn cubic_matrix(n_in: usize, n_out: usize, a: f64) -> Vec<Vec<f32>> {
-    let k = |x: f64| {
-        let x = x.abs();
-        if x <= 1.0 {
-            ((a + 2.0) * x - (a + 3.0)) * x * x + 1.0
-        } else if x < 2.0 {
-            ((a * x - 5.0 * a) * x + 8.0 * a) * x - 4.0 * a
-        } else {
-            0.0
-        }
-    };
+    let k = |x: f64| super::preprocess::keys_cubic(x, a);
     let scale = n_in as f64 / n_out as f64;
     (0..n_out)
         .map(|i| {

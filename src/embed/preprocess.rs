@@ -157,20 +157,24 @@ fn norm(v: f32, c: usize) -> f32 {
     ((v as f64 / 255.0 - CLIP_MEAN[c]) / CLIP_STD[c]) as f32
 }
 
+/// Keys' cubic convolution kernel with parameter `a` (PIL and PyTorch bicubic use
+/// a = −0.5 and −0.75). At |x| = 1 both pieces are 0, so the boundary choice is moot.
+pub fn keys_cubic(x: f64, a: f64) -> f64 {
+    let x = x.abs();
+    if x <= 1.0 {
+        ((a + 2.0) * x - (a + 3.0)) * x * x + 1.0
+    } else if x < 2.0 {
+        ((a * x - 5.0 * a) * x + 8.0 * a) * x - 4.0 * a
+    } else {
+        0.0
+    }
+}
+
 /// PIL's bicubic resampling weights (a = −0.5; widened by the scale when shrinking,
 /// taps outside the image dropped and the rest renormalised): `n_out × n_in`.
 pub fn pil_bicubic(n_in: usize, n_out: usize) -> Matrix {
     let a = -0.5f64;
-    let k = |x: f64| {
-        let x = x.abs();
-        if x < 1.0 {
-            ((a + 2.0) * x - (a + 3.0)) * x * x + 1.0
-        } else if x < 2.0 {
-            ((a * x - 5.0 * a) * x + 8.0 * a) * x - 4.0 * a
-        } else {
-            0.0
-        }
-    };
+    let k = |x: f64| keys_cubic(x, a);
     let scale = n_in as f64 / n_out as f64;
     let ss = scale.max(1.0);
     let support = 2.0 * ss;
