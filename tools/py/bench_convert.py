@@ -36,6 +36,7 @@ def main():
     p.add_argument("--image", type=int, default=128)
     p.add_argument("--repeat", type=int, default=2, help="runs of dmpel-data and zstd (best is kept)")
     p.add_argument("--keep", help="work in this folder and keep it")
+    p.add_argument("--input", help="benchmark this LIBERO HDF5 file (e.g. one tools/dmpel-sim generated) instead")
     a = p.parse_args()
     binary = ROOT / "target" / "release" / "dmpel-data"
     if not binary.exists():
@@ -43,7 +44,7 @@ def main():
     work = Path(a.keep) if a.keep else Path(tempfile.mkdtemp(prefix="dmpel-bench-"))
     work.mkdir(parents=True, exist_ok=True)
     try:
-        src = work / "bench_task_demo.hdf5"
+        src = Path(a.input).resolve() if a.input else work / "bench_task_demo.hdf5"
         if not src.exists():
             t = time.perf_counter()
             write_fixture(src, demos=a.demos, steps=a.steps, image=a.image, seed=1, extra_key=False)
@@ -53,7 +54,8 @@ def main():
         with open(src, "rb") as f:  # warm the page cache for every contender alike
             while f.read(1 << 24):
                 pass
-        print(f"input: {mb:.1f} MB, {a.demos} demos x ~{a.steps} steps, two {a.image}x{a.image} cameras, {os.cpu_count()} cores")
+        what = src.name if a.input else f"{a.demos} demos x ~{a.steps} steps, two {a.image}x{a.image} cameras"
+        print(f"input: {mb:.1f} MB, {what}, {os.cpu_count()} cores")
 
         def ours():
             out = work / "ours"
@@ -61,7 +63,7 @@ def main():
             return timed([str(binary), "convert", str(src), "-o", str(out)], stdout=subprocess.DEVNULL)
 
         t_ours = min(ours() for _ in range(a.repeat))
-        out_size = (work / "ours" / "bench_task_demo.mcap").stat().st_size
+        out_size = (work / "ours" / (src.stem + ".mcap")).stat().st_size
         t_zstd = min(
             timed(["zstd", "-3", "-q", "-c", str(src)], stdout=subprocess.DEVNULL) for _ in range(a.repeat)
         )
