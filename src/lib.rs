@@ -5,4 +5,5 @@ pub mod check;
 pub mod convert;
 pub mod embed;
 pub mod format;
+pub mod learn;
 pub mod libero;

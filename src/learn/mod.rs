@@ -1,0 +1,49 @@
+//! The learner's numeric building blocks (issue 5): differentiable ops, the LoRA expert
+//! library layer, the router, the GMM loss, FiLM and block-causal attention.
+//!
+//! Every piece here is built from candle tensor ops that have a backward pass. candle
+//! 0.11's fused `candle_nn::ops::{softmax_last_dim, layer_norm, rms_norm}` have none
+//! (their backward returns `BackwardNotSupported`), so [`ops`] re-implements them; the
+//! tests in `tests/learn_grad.rs` check each gradient against central finite differences.
+//!
+//! | module | what it is |
+//! |---|---|
+//! | [`ops`] | layer norm, max-subtracted softmax, log-sum-exp, tanh GELU, softplus |
+//! | [`rng`] | a seeded SplitMix64 generator (experts' initial A, router init, dropout) |
+//! | [`lora`] | `LoraLinear`: frozen base linear plus an [`lora::ExpertLibrary`] of low-rank experts |
+//! | [`router`] | the coefficient router: MLP, 2·sigmoid, per-group top-k, dropout, growth |
+//! | [`gmm`] | the Gaussian-mixture action loss and the inference mode mean |
+//! | [`film`] | FiLM fusion: gamma, beta from the text embedding |
+//! | [`attention`] | block-causal multi-head self-attention with LoRA-mixture q and v |
+//!
+//! Not here yet: the training loop, the optimiser, checkpoints and a matmul that skips
+//! the gradient of frozen weights (candle computes it and throws it away).
+
+pub mod attention;
+pub mod film;
+pub mod gmm;
+pub mod lora;
+pub mod ops;
+pub mod rng;
+pub mod router;
+
+/// Errors of the learner's building blocks.
+#[derive(Debug, thiserror::Error)]
+pub enum LearnError {
+    #[error(transparent)]
+    Candle(#[from] candle_core::Error),
+    /// An input whose shape does not fit the layer (`lora q: coefficients have 3 experts, library has 2`).
+    #[error("{op}: {msg}")]
+    Shape { op: &'static str, msg: String },
+    /// A new expert's A cannot be orthogonal to the existing ones: their span is full.
+    #[error(
+        "{op}: no room for expert {index}: {existing} existing experts already span the {dim}-dimensional space of A"
+    )]
+    LibraryFull { op: &'static str, index: usize, existing: usize, dim: usize },
+}
+
+pub type Result<T> = std::result::Result<T, LearnError>;
+
+pub(crate) fn shape_err(op: &'static str, msg: impl Into<String>) -> LearnError {
+    LearnError::Shape { op, msg: msg.into() }
+}

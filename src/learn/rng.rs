@@ -1,0 +1,58 @@
+//! A small seeded generator (SplitMix64), so experts' initial A, router initialisation
+//! and coefficient dropout are reproducible from a seed without a new dependency.
+
+use candle_core::{DType, Device, Shape, Tensor};
+
+use super::Result;
+
+/// SplitMix64 (Steele, Lea, Flood 2014): 64-bit state, one multiply-xorshift per draw.
+#[derive(Clone, Debug)]
+pub struct SplitMix64 {
+    state: u64,
+}
+
+impl SplitMix64 {
+    pub fn new(seed: u64) -> Self {
+        SplitMix64 { state: seed }
+    }
+
+    pub fn next_u64(&mut self) -> u64 {
+        self.state = self.state.wrapping_add(0x9E37_79B9_7F4A_7C15);
+        let mut z = self.state;
+        z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+        z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+        z ^ (z >> 31)
+    }
+
+    /// Uniform in [0, 1) with 53 random bits.
+    pub fn uniform(&mut self) -> f64 {
+        (self.next_u64() >> 11) as f64 * (1.0 / (1u64 << 53) as f64)
+    }
+
+    /// Standard normal (Box–Muller; one of the pair is discarded).
+    pub fn normal(&mut self) -> f64 {
+        let u1 = 1.0 - self.uniform(); // (0, 1]
+        let u2 = self.uniform();
+        (-2.0 * u1.ln()).sqrt() * (std::f64::consts::TAU * u2).cos()
+    }
+
+    /// A tensor of standard normal values.
+    pub fn normal_tensor<S: Into<Shape>>(&mut self, shape: S, dtype: DType, device: &Device) -> Result<Tensor> {
+        let shape = shape.into();
+        let data: Vec<f64> = (0..shape.elem_count()).map(|_| self.normal()).collect();
+        Ok(Tensor::from_vec(data, shape, device)?.to_dtype(dtype)?)
+    }
+
+    /// A tensor uniform in [-bound, bound).
+    pub fn uniform_tensor<S: Into<Shape>>(
+        &mut self,
+        shape: S,
+        bound: f64,
+        dtype: DType,
+        device: &Device,
+    ) -> Result<Tensor> {
+        let shape = shape.into();
+        let data: Vec<f64> = (0..shape.elem_count()).map(|_| (2.0 * self.uniform() - 1.0) * bound).collect();
+        Ok(Tensor::from_vec(data, shape, device)?.to_dtype(dtype)?)
+    }
+}

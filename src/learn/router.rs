@@ -1,0 +1,195 @@
+//! The router: per-sample coefficients for every sub-module's expert library.
+//!
+//! `Linear(in→256) GELU Linear(256→256) GELU Linear(256→M·D)`, then 2·sigmoid (values in
+//! [0, 2]), then top-k inside each sub-module's group of D (the k largest kept at their
+//! values, ties to the lower index, the rest zero), then — while training — inverted
+//! dropout on the coefficients (kept ones scaled by 1/(1−p), as `torch.nn.Dropout`),
+//! applied after top-k. The output (B, M·D) is laid out group-major: sub-module m's
+//! coefficients are columns m·D .. (m+1)·D.
+//!
+//! Growth (the paper's): the last layer gains one output per group; the new rows and
+//! biases are zero, the old ones copied, so the old scores are unchanged.
+
+use candle_core::{DType, Device, Tensor, Var};
+use candle_nn::{Module, VarBuilder};
+
+use super::ops::{gelu, sigmoid};
+use super::rng::SplitMix64;
+use super::{shape_err, Result};
+
+/// Sizes of the router (file-facing: saved next to its weights).
+#[derive(Clone, Debug, PartialEq)]
+pub struct RouterConfig {
+    pub input: usize,
+    pub hidden: usize,
+    /// M, the number of sub-modules (groups).
+    pub groups: usize,
+    /// D, the library size of every group.
+    pub experts: usize,
+    pub top_k: usize,
+    pub dropout: f64,
+}
+
+impl RouterConfig {
+    /// The paper's router: hidden 256, top-3, dropout 0.15.
+    pub fn new(input: usize, groups: usize, experts: usize) -> Self {
+        RouterConfig { input, hidden: 256, groups, experts, top_k: 3, dropout: 0.15 }
+    }
+}
+
+/// One trainable dense layer: weight (out, in), bias (out).
+#[derive(Clone, Debug)]
+pub struct Dense {
+    pub weight: Var,
+    pub bias: Var,
+}
+
+impl Dense {
+    /// PyTorch's default init: U(−1/sqrt(in), 1/sqrt(in)) for weight and bias.
+    fn init(rng: &mut SplitMix64, d_in: usize, d_out: usize, dtype: DType, device: &Device) -> Result<Self> {
+        let bound = 1.0 / (d_in as f64).sqrt();
+        let weight = Var::from_tensor(&rng.uniform_tensor((d_out, d_in), bound, dtype, device)?)?;
+        let bias = Var::from_tensor(&rng.uniform_tensor(d_out, bound, dtype, device)?)?;
+        Ok(Dense { weight, bias })
+    }
+
+    fn load(vb: VarBuilder, d_in: usize, d_out: usize) -> Result<Self> {
+        let weight = Var::from_tensor(&vb.get((d_out, d_in), "weight")?)?;
+        let bias = Var::from_tensor(&vb.get(d_out, "bias")?)?;
+        Ok(Dense { weight, bias })
+    }
+
+    pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        let lin = candle_nn::Linear::new(self.weight.as_tensor().clone(), Some(self.bias.as_tensor().clone()));
+        Ok(lin.forward(x)?)
+    }
+}
+
+#[derive(Clone, Debug)]
+pub struct Router {
+    cfg: RouterConfig,
+    l1: Dense, // (hidden, input)
+    l2: Dense, // (hidden, hidden)
+    l3: Dense, // (M·D, hidden)
+}
+
+impl Router {
+    /// Random initialisation from `seed`.
+    pub fn new(cfg: RouterConfig, seed: u64, dtype: DType, device: &Device) -> Result<Self> {
+        let mut rng = SplitMix64::new(seed);
+        let l1 = Dense::init(&mut rng, cfg.input, cfg.hidden, dtype, device)?;
+        let l2 = Dense::init(&mut rng, cfg.hidden, cfg.hidden, dtype, device)?;
+        let l3 = Dense::init(&mut rng, cfg.hidden, cfg.groups * cfg.experts, dtype, device)?;
+        Ok(Router { cfg, l1, l2, l3 })
+    }
+
+    /// Loads `l1`, `l2`, `l3` (`weight`, `bias` each) from `vb`.
+    pub fn load(vb: VarBuilder, cfg: RouterConfig) -> Result<Self> {
+        let l1 = Dense::load(vb.pp("l1"), cfg.input, cfg.hidden)?;
+        let l2 = Dense::load(vb.pp("l2"), cfg.hidden, cfg.hidden)?;
+        let l3 = Dense::load(vb.pp("l3"), cfg.hidden, cfg.groups * cfg.experts)?;
+        Ok(Router { cfg, l1, l2, l3 })
+    }
+
+    pub fn config(&self) -> &RouterConfig {
+        &self.cfg
+    }
+
+    /// Every trainable tensor with its hierarchical name (`l3.weight`, …).
+    pub fn named_vars(&self) -> Vec<(String, Var)> {
+        [("l1", &self.l1), ("l2", &self.l2), ("l3", &self.l3)]
+            .into_iter()
+            .flat_map(|(n, l)| [(format!("{n}.weight"), l.weight.clone()), (format!("{n}.bias"), l.bias.clone())])
+            .collect()
+    }
+
+    /// r (B, input) → 2·sigmoid scores (B, M·D), before top-k and dropout.
+    pub fn scores(&self, r: &Tensor) -> Result<Tensor> {
+        let h = gelu(&self.l1.forward(r)?)?; // (B, hidden)
+        let h = gelu(&self.l2.forward(&h)?)?; // (B, hidden)
+        let logits = self.l3.forward(&h)?; // (B, M·D)
+        Ok((sigmoid(&logits)? * 2.0)?)
+    }
+
+    /// r (B, input) → coefficients (B, M·D): scores, per-group top-k, and dropout when
+    /// `dropout` holds a generator (training).
+    pub fn forward(&self, r: &Tensor, dropout: Option<&mut SplitMix64>) -> Result<Tensor> {
+        let s = self.scores(r)?;
+        let mut c = top_k_per_group(&s, self.cfg.groups, self.cfg.top_k)?;
+        if let Some(rng) = dropout {
+            let p = self.cfg.dropout;
+            if p > 0.0 {
+                let n = c.elem_count();
+                let keep: Vec<f64> = (0..n).map(|_| if rng.uniform() < p { 0.0 } else { 1.0 / (1.0 - p) }).collect();
+                let mask = Tensor::from_vec(keep, c.shape(), c.device())?.to_dtype(c.dtype())?;
+                c = (c * mask)?;
+            }
+        }
+        Ok(c)
+    }
+
+    /// Grow every group by one expert: the last layer gains one zero row (and zero bias)
+    /// at the end of each group; old rows are copied.
+    pub fn grow(&mut self) -> Result<()> {
+        let (m, d, h) = (self.cfg.groups, self.cfg.experts, self.cfg.hidden);
+        let w = self.l3.weight.as_tensor().detach().reshape((m, d, h))?; // (M, D, hidden)
+        let zw = Tensor::zeros((m, 1, h), w.dtype(), w.device())?;
+        let w = Tensor::cat(&[&w, &zw], 1)?.reshape((m * (d + 1), h))?; // (M·(D+1), hidden)
+        let b = self.l3.bias.as_tensor().detach().reshape((m, d))?;
+        let zb = Tensor::zeros((m, 1), b.dtype(), b.device())?;
+        let b = Tensor::cat(&[&b, &zb], 1)?.reshape(m * (d + 1))?;
+        self.l3 = Dense { weight: Var::from_tensor(&w)?, bias: Var::from_tensor(&b)? };
+        self.cfg.experts = d + 1;
+        Ok(())
+    }
+}
+
+/// Keep the k largest values of each group of D = cols/M columns (ties to the lower
+/// index), zero the rest. s (B, M·D) → (B, M·D). The mask is a constant, so the kept
+/// values carry their gradient.
+pub fn top_k_per_group(s: &Tensor, groups: usize, k: usize) -> Result<Tensor> {
+    let (b, cols) = s.dims2()?;
+    if groups == 0 || !cols.is_multiple_of(groups) {
+        return Err(shape_err("top_k", format!("{cols} coefficients do not split into {groups} groups")));
+    }
+    let d = cols / groups;
+    if k >= d {
+        return Ok(s.clone());
+    }
+    let vals: Vec<Vec<f64>> = s.detach().to_dtype(DType::F64)?.to_vec2()?;
+    let mut mask = vec![0f64; b * cols];
+    let mut idx: Vec<usize> = Vec::with_capacity(d);
+    for (row, v) in vals.iter().enumerate() {
+        for g in 0..groups {
+            let group = &v[g * d..(g + 1) * d];
+            idx.clear();
+            idx.extend(0..d);
+            // Descending value; equal values keep ascending index (stable sort).
+            idx.sort_by(|&i, &j| group[j].total_cmp(&group[i]));
+            for &i in &idx[..k] {
+                mask[row * cols + g * d + i] = 1.0;
+            }
+        }
+    }
+    let mask = Tensor::from_vec(mask, (b, cols), s.device())?.to_dtype(s.dtype())?;
+    Ok((s * mask)?)
+}
+
+/// Pad stored coefficient vectors with zeros for experts added later:
+/// old (B, M·D_old) → (B, M·D_new), per group.
+pub fn pad_coefficients(old: &Tensor, groups: usize, d_new: usize) -> Result<Tensor> {
+    let (b, cols) = old.dims2()?;
+    if groups == 0 || !cols.is_multiple_of(groups) {
+        return Err(shape_err("pad_coefficients", format!("{cols} coefficients do not split into {groups} groups")));
+    }
+    let d_old = cols / groups;
+    if d_new < d_old {
+        return Err(shape_err("pad_coefficients", format!("cannot pad {d_old} experts per group down to {d_new}")));
+    }
+    if d_new == d_old {
+        return Ok(old.clone());
+    }
+    let o = old.reshape((b, groups, d_old))?;
+    let z = Tensor::zeros((b, groups, d_new - d_old), old.dtype(), old.device())?;
+    Ok(Tensor::cat(&[&o, &z], 2)?.reshape((b, groups * d_new))?)
+}

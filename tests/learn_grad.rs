@@ -1,0 +1,442 @@
+//! The learner's building blocks (`dmpel::learn`): candle's backward gradients against
+//! central finite differences (f64, eps 1e-5, relative error < 1e-4) on tiny seeded
+//! tensors, and the expert-library, router and top-k invariants.
+#![allow(clippy::unwrap_used)] // tests: a panic is the failure report
+
+use std::collections::HashMap;
+
+use candle_core::{DType, Device, Tensor, Var};
+use candle_nn::VarBuilder;
+use dmpel::learn::attention::BlockCausalAttention;
+use dmpel::learn::film::Film;
+use dmpel::learn::gmm::{gmm_nll, mode_mean};
+use dmpel::learn::lora::LoraLinear;
+use dmpel::learn::ops::{gelu, layer_norm, softmax_last_dim, softplus};
+use dmpel::learn::rng::SplitMix64;
+use dmpel::learn::router::{pad_coefficients, top_k_per_group, Router, RouterConfig};
+use dmpel::learn::{LearnError, Result};
+
+const EPS: f64 = 1e-5;
+const TOL: f64 = 1e-4;
+
+fn randn(rng: &mut SplitMix64, shape: &[usize]) -> Tensor {
+    rng.normal_tensor(shape, DType::F64, &Device::Cpu).unwrap()
+}
+
+fn var(rng: &mut SplitMix64, shape: &[usize]) -> Var {
+    Var::from_tensor(&randn(rng, shape)).unwrap()
+}
+
+/// Σ y·w with fixed random weights w, so no gradient vanishes by symmetry.
+fn weighted_sum(y: &Tensor, w: &Tensor) -> Result<Tensor> {
+    Ok((y * w)?.sum_all()?)
+}
+
+/// Compares the backward gradient of the scalar `f()` with central differences for every
+/// element of every named Var; the numeric gradient must not vanish.
+fn check_grad(what: &str, vars: &[(&str, &Var)], f: &dyn Fn() -> Result<Tensor>) {
+    let grads = f().unwrap().backward().unwrap();
+    for (name, v) in vars {
+        let orig: Vec<f64> = v.flatten_all().unwrap().to_vec1().unwrap();
+        let analytic: Vec<f64> = match grads.get(v.as_tensor()) {
+            Some(g) => g.flatten_all().unwrap().to_vec1().unwrap(),
+            None => vec![0.0; orig.len()],
+        };
+        let shape = v.shape().clone();
+        let eval = |i: usize, delta: f64| -> f64 {
+            let mut p = orig.clone();
+            p[i] += delta;
+            v.set(&Tensor::from_vec(p, shape.clone(), &Device::Cpu).unwrap()).unwrap();
+            f().unwrap().to_scalar::<f64>().unwrap()
+        };
+        let numeric: Vec<f64> = (0..orig.len()).map(|i| (eval(i, EPS) - eval(i, -EPS)) / (2.0 * EPS)).collect();
+        v.set(&Tensor::from_vec(orig.clone(), shape.clone(), &Device::Cpu).unwrap()).unwrap();
+        let norm = |x: &[f64]| x.iter().map(|a| a * a).sum::<f64>().sqrt();
+        let diff: Vec<f64> = analytic.iter().zip(&numeric).map(|(a, n)| a - n).collect();
+        let n = norm(&numeric);
+        assert!(n > 1e-8, "{what}/{name}: numeric gradient vanishes, the check would be vacuous");
+        let rel = norm(&diff) / n;
+        assert!(rel < TOL, "{what}/{name}: relative error {rel:e}\nanalytic {analytic:?}\nnumeric  {numeric:?}");
+    }
+}
+
+/// A LoRA layer with three experts (two frozen with trained-looking B and b, the newest
+/// with random A, B, b so every gradient is non-trivial).
+fn lora_with_experts(rng: &mut SplitMix64, d_in: usize, d_out: usize, rank: usize, experts: usize) -> LoraLinear {
+    let mut l = LoraLinear::from_base(randn(rng, &[d_out, d_in]), Some(randn(rng, &[d_out])), rank, true).unwrap();
+    for j in 0..experts {
+        l.library.add_expert(100 + j as u64).unwrap();
+        let e = l.library.newest().unwrap();
+        e.b.set(&randn(rng, &[rank, d_out])).unwrap();
+        e.bias.as_ref().unwrap().set(&randn(rng, &[d_out])).unwrap();
+    }
+    l
+}
+
+#[test]
+fn layer_norm_gradient() {
+    let mut rng = SplitMix64::new(1);
+    let (x, g, b, w) = (var(&mut rng, &[3, 5]), var(&mut rng, &[5]), var(&mut rng, &[5]), randn(&mut rng, &[3, 5]));
+    check_grad("layer_norm", &[("x", &x), ("gamma", &g), ("beta", &b)], &|| {
+        weighted_sum(&layer_norm(&x, &g, &b, 1e-5)?, &w)
+    });
+}
+
+#[test]
+fn layer_norm_matches_candle_forward() {
+    let mut rng = SplitMix64::new(11);
+    // candle's fused layer norm has no f64 kernel: compare in f32.
+    let f32s = |t: Tensor| t.to_dtype(DType::F32).unwrap();
+    let (x, g, b) = (f32s(randn(&mut rng, &[4, 6])), f32s(randn(&mut rng, &[6])), f32s(randn(&mut rng, &[6])));
+    let ours = layer_norm(&x, &g, &b, 1e-5).unwrap();
+    let fused = candle_nn::ops::layer_norm(&x, &g, &b, 1e-5).unwrap();
+    let d = (ours - fused).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap();
+    assert!(d < 1e-5, "layer_norm differs from candle's fused forward by {d}");
+}
+
+#[test]
+fn softmax_gradient_and_forward() {
+    let mut rng = SplitMix64::new(2);
+    let x = Var::from_tensor(&(randn(&mut rng, &[3, 4]) * 3.0).unwrap()).unwrap();
+    let w = randn(&mut rng, &[3, 4]);
+    check_grad("softmax", &[("x", &x)], &|| weighted_sum(&softmax_last_dim(&x)?, &w));
+    let fused = candle_nn::ops::softmax_last_dim(&x).unwrap();
+    let d = (softmax_last_dim(&x).unwrap() - fused).unwrap().abs().unwrap().max_all().unwrap();
+    assert!(d.to_scalar::<f64>().unwrap() < 1e-12);
+    // Large logits: the max subtraction keeps it finite.
+    let big = Tensor::new(&[[1000.0f64, 999.0, -1000.0]], &Device::Cpu).unwrap();
+    let s: Vec<Vec<f64>> = softmax_last_dim(&big).unwrap().to_vec2().unwrap();
+    assert!(s[0].iter().all(|v| v.is_finite()) && (s[0].iter().sum::<f64>() - 1.0).abs() < 1e-12);
+}
+
+/// The guard has teeth: candle 0.11's fused softmax, layer norm and rms norm are built
+/// with `apply_op*_no_bwd`, so backward succeeds and the input silently gets no gradient.
+#[test]
+fn fused_ops_drop_the_gradient() {
+    let mut rng = SplitMix64::new(3);
+    let f32s = |t: Tensor| t.to_dtype(DType::F32).unwrap();
+    let x = Var::from_tensor(&f32s(randn(&mut rng, &[2, 4]))).unwrap();
+    let g = Var::from_tensor(&f32s(randn(&mut rng, &[4]))).unwrap();
+    let b = Var::from_tensor(&f32s(randn(&mut rng, &[4]))).unwrap();
+    let w = f32s(randn(&mut rng, &[2, 4]));
+    let fused = [
+        ("softmax_last_dim", candle_nn::ops::softmax_last_dim(&x).unwrap()),
+        ("layer_norm", candle_nn::ops::layer_norm(&x, &g, &b, 1e-5).unwrap()),
+        ("rms_norm", candle_nn::ops::rms_norm(&x, &g, 1e-5).unwrap()),
+    ];
+    for (name, y) in fused {
+        let grads = weighted_sum(&y, &w).unwrap().backward().unwrap();
+        assert!(grads.get(x.as_tensor()).is_none(), "candle_nn::ops::{name} now has a backward pass");
+        assert!(grads.get(g.as_tensor()).is_none(), "candle_nn::ops::{name} now passes a gradient to its scale");
+    }
+    // Ours, on the same input, does reach x.
+    let grads = weighted_sum(&softmax_last_dim(&x).unwrap(), &w).unwrap().backward().unwrap();
+    assert!(grads.get(x.as_tensor()).is_some());
+}
+
+#[test]
+fn gelu_and_softplus_gradients() {
+    let mut rng = SplitMix64::new(4);
+    let x = Var::from_tensor(&(randn(&mut rng, &[12]) * 2.0).unwrap()).unwrap();
+    let w = randn(&mut rng, &[12]);
+    check_grad("gelu", &[("x", &x)], &|| weighted_sum(&gelu(&x)?, &w));
+    check_grad("softplus", &[("x", &x)], &|| weighted_sum(&softplus(&x)?, &w));
+    // gelu is the tanh form (candle's Tensor::gelu); softplus stays finite for large |x|.
+    let d = (gelu(&x).unwrap() - x.gelu().unwrap()).unwrap().abs().unwrap().max_all().unwrap();
+    assert!(d.to_scalar::<f64>().unwrap() < 1e-12);
+    let sp: Vec<f64> =
+        softplus(&Tensor::new(&[-800.0f64, 0.0, 800.0], &Device::Cpu).unwrap()).unwrap().to_vec1().unwrap();
+    assert!(sp[0] >= 0.0 && sp[0] < 1e-300 && (sp[1] - 2f64.ln()).abs() < 1e-15 && sp[2] == 800.0);
+}
+
+#[test]
+fn lora_mixture_gradient() {
+    let mut rng = SplitMix64::new(5);
+    let l = lora_with_experts(&mut rng, 3, 4, 2, 3);
+    let e = l.library.newest().unwrap().clone();
+    e.a.set(&randn(&mut rng, &[3, 2])).unwrap();
+    let c = var(&mut rng, &[2, 3]);
+    let x3 = var(&mut rng, &[2, 3, 3]); // (B, T, d_in)
+    let w3 = randn(&mut rng, &[2, 3, 4]);
+    let bias = e.bias.as_ref().unwrap();
+    let vars = [("x", &x3), ("A_new", &e.a), ("B_new", &e.b), ("b_new", bias), ("c", &c)];
+    check_grad("lora (B, T, d_in)", &vars, &|| weighted_sum(&l.forward(&x3, &c)?, &w3));
+    let x2 = var(&mut rng, &[2, 3]); // (B, d_in)
+    let w2 = randn(&mut rng, &[2, 4]);
+    let vars = [("x", &x2), ("A_new", &e.a), ("B_new", &e.b), ("c", &c)];
+    check_grad("lora (B, d_in)", &vars, &|| weighted_sum(&l.forward(&x2, &c)?, &w2));
+}
+
+/// The forward is the formula of METHOD.md §3, computed here sample by sample.
+#[test]
+fn lora_forward_matches_formula() {
+    let mut rng = SplitMix64::new(6);
+    let l = lora_with_experts(&mut rng, 3, 4, 2, 2);
+    let c = randn(&mut rng, &[2, 2]);
+    let x = randn(&mut rng, &[2, 3]);
+    let y = l.forward(&x, &c).unwrap();
+    let lib = &l.library;
+    let experts: Vec<(Tensor, Tensor, Tensor)> = vec![
+        (lib.frozen()[0].a.clone(), lib.frozen()[0].b.clone(), lib.frozen()[0].bias.clone().unwrap()),
+        (
+            lib.newest().unwrap().a.as_tensor().clone(),
+            lib.newest().unwrap().b.as_tensor().clone(),
+            lib.newest().unwrap().bias.as_ref().unwrap().as_tensor().clone(),
+        ),
+    ];
+    // Base part: y with all coefficients zero.
+    let base = l.forward(&x, &Tensor::zeros((2, 2), DType::F64, &Device::Cpu).unwrap()).unwrap();
+    for s in 0..2 {
+        let cs: Vec<f64> = c.get(s).unwrap().to_vec1().unwrap();
+        let mix = |k: usize| -> Tensor {
+            let mut acc = (
+                experts[0].0.zeros_like().unwrap(),
+                experts[0].1.zeros_like().unwrap(),
+                experts[0].2.zeros_like().unwrap(),
+            );
+            for (j, e) in experts.iter().enumerate() {
+                acc.0 = (acc.0 + (&e.0 * cs[j]).unwrap()).unwrap();
+                acc.1 = (acc.1 + (&e.1 * cs[j]).unwrap()).unwrap();
+                acc.2 = (acc.2 + (&e.2 * cs[j]).unwrap()).unwrap();
+            }
+            [acc.0, acc.1, acc.2][k].clone()
+        };
+        let xs = x.get(s).unwrap().unsqueeze(0).unwrap(); // (1, d_in)
+        let delta = (xs.matmul(&mix(0)).unwrap().matmul(&mix(1)).unwrap() * (16.0 / 2.0)).unwrap();
+        let want = (base.get(s).unwrap() + delta.squeeze(0).unwrap() + mix(2)).unwrap();
+        let d = (want - y.get(s).unwrap()).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f64>().unwrap();
+        assert!(d < 1e-12, "sample {s}: differs from the formula by {d}");
+    }
+}
+
+#[test]
+fn new_expert_is_orthogonal_with_unit_norm() {
+    let mut rng = SplitMix64::new(7);
+    let mut l = LoraLinear::from_base(randn(&mut rng, &[3, 4]), None, 2, false).unwrap(); // A is 4×2: room for 8
+    let flat = |t: &Tensor| -> Vec<f64> { t.flatten_all().unwrap().to_vec1().unwrap() };
+    for k in 0..8 {
+        l.library.add_expert(k).unwrap();
+        let a_new = flat(l.library.newest().unwrap().a.as_tensor());
+        let nrm: f64 = a_new.iter().map(|v| v * v).sum::<f64>().sqrt();
+        assert!((nrm - 1.0).abs() < 1e-12, "expert {k}: norm {nrm}");
+        for (j, e) in l.library.frozen().iter().enumerate() {
+            let ip: f64 = flat(&e.a).iter().zip(&a_new).map(|(p, q)| p * q).sum();
+            assert!(ip.abs() < 1e-6, "expert {k}: <A_new, A_{j}> = {ip}");
+        }
+        // Training moves A off its initial direction; the next one must still be orthogonal.
+        let moved = (l.library.newest().unwrap().a.as_tensor() + (randn(&mut rng, &[4, 2]) * 0.3).unwrap()).unwrap();
+        l.library.newest().unwrap().a.set(&moved).unwrap();
+    }
+    assert!(matches!(l.library.add_expert(99), Err(LearnError::LibraryFull { existing: 8, dim: 8, .. })));
+}
+
+#[test]
+fn older_experts_stay_frozen() {
+    let mut rng = SplitMix64::new(8);
+    let mut l = lora_with_experts(&mut rng, 3, 4, 2, 2);
+    let bits = |t: &Tensor| -> Vec<u64> {
+        t.flatten_all().unwrap().to_vec1::<f64>().unwrap().iter().map(|v| v.to_bits()).collect()
+    };
+    let snapshot = |l: &LoraLinear| -> Vec<Vec<u64>> {
+        l.library.frozen().iter().flat_map(|e| [bits(&e.a), bits(&e.b), bits(e.bias.as_ref().unwrap())]).collect()
+    };
+    let before = snapshot(&l);
+    let newest_before = l.library.newest().unwrap().clone();
+    let newest_bits = [bits(&newest_before.a), bits(&newest_before.b), bits(newest_before.bias.as_ref().unwrap())];
+    l.library.add_expert(7).unwrap();
+    assert_eq!(l.library.len(), 3);
+    let after = snapshot(&l);
+    assert_eq!(&after[..before.len()], &before[..], "older experts changed");
+    assert_eq!(&after[before.len()..], &newest_bits[..], "the frozen copy of the previous newest differs");
+    let names: Vec<String> = l.library.named_tensors().into_iter().map(|(n, _)| n).collect();
+    assert_eq!(names.len(), 9);
+    assert_eq!(&names[6..], &["experts.2.a", "experts.2.b", "experts.2.bias"]);
+    // Moving the old Var no longer moves its frozen copy.
+    newest_before.b.set(&randn(&mut rng, &[2, 4])).unwrap();
+    assert_eq!(snapshot(&l), after);
+    // Trainable set: exactly the newest expert's A, B, b; no gradient reaches frozen ones.
+    let trainable = l.library.trainable_vars();
+    assert_eq!(trainable.len(), 3);
+    let newest = l.library.newest().unwrap();
+    let ids: Vec<_> = trainable.iter().map(|v| v.as_tensor().id()).collect();
+    assert_eq!(
+        ids,
+        vec![newest.a.as_tensor().id(), newest.b.as_tensor().id(), newest.bias.as_ref().unwrap().as_tensor().id()]
+    );
+    newest.b.set(&randn(&mut rng, &[2, 4])).unwrap();
+    let x = randn(&mut rng, &[2, 3]);
+    let c = randn(&mut rng, &[2, 3]);
+    let grads = l.forward(&x, &c).unwrap().sum_all().unwrap().backward().unwrap();
+    for e in l.library.frozen() {
+        assert!(!e.a.is_variable() && !e.b.is_variable());
+        assert!(
+            grads.get(&e.a).is_none() && grads.get(&e.b).is_none() && grads.get(e.bias.as_ref().unwrap()).is_none()
+        );
+    }
+    assert!(trainable.iter().all(|v| grads.get(v.as_tensor()).is_some()));
+}
+
+fn tensors_vb(named: Vec<(String, Tensor)>) -> VarBuilder<'static> {
+    VarBuilder::from_tensors(named.into_iter().collect::<HashMap<_, _>>(), DType::F64, &Device::Cpu)
+}
+
+fn linear_tensors(rng: &mut SplitMix64, prefix: &str, d_in: usize, d_out: usize) -> Vec<(String, Tensor)> {
+    vec![(format!("{prefix}.weight"), randn(rng, &[d_out, d_in])), (format!("{prefix}.bias"), randn(rng, &[d_out]))]
+}
+
+fn add_trained_expert(rng: &mut SplitMix64, l: &mut LoraLinear, seed: u64) {
+    l.library.add_expert(seed).unwrap();
+    let cfg = l.config().clone();
+    l.library.newest().unwrap().b.set(&(randn(rng, &[cfg.rank, cfg.d_out]) * 0.5).unwrap()).unwrap();
+}
+
+#[test]
+fn attention_gradient() {
+    let mut rng = SplitMix64::new(9);
+    let (dim, heads, n, t, b) = (4, 2, 2, 2, 2);
+    let mut named = Vec::new();
+    for p in ["q", "k", "v", "out"] {
+        named.extend(linear_tensors(&mut rng, p, dim, dim));
+    }
+    let mut att = BlockCausalAttention::new(tensors_vb(named), dim, heads, n, 2).unwrap();
+    for s in 0..2 {
+        add_trained_expert(&mut rng, &mut att.q, s);
+        add_trained_expert(&mut rng, &mut att.v, 10 + s);
+    }
+    let x = Var::from_tensor(&(randn(&mut rng, &[b, t * n, dim]) * 0.7).unwrap()).unwrap();
+    let c = var(&mut rng, &[b, 2]);
+    let w = randn(&mut rng, &[b, t * n, dim]);
+    let (qe, ve) = (att.q.library.newest().unwrap().clone(), att.v.library.newest().unwrap().clone());
+    let vars = [("x", &x), ("c", &c), ("q.A_new", &qe.a), ("q.B_new", &qe.b), ("v.A_new", &ve.a), ("v.B_new", &ve.b)];
+    check_grad("attention", &vars, &|| weighted_sum(&att.forward(&x, &c)?, &w));
+
+    // Block causality: changing step 1's tokens leaves step 0's outputs alone, and changing
+    // the second token of step 0 changes the first token's output.
+    let y = att.forward(&x, &c).unwrap();
+    let x2 = x.as_tensor().slice_assign(&[0..b, n..t * n, 0..dim], &randn(&mut rng, &[b, n, dim])).unwrap();
+    let y2 = att.forward(&x2, &c).unwrap();
+    let d0 = (y.narrow(1, 0, n).unwrap() - y2.narrow(1, 0, n).unwrap()).unwrap().abs().unwrap().max_all().unwrap();
+    assert_eq!(d0.to_scalar::<f64>().unwrap(), 0.0);
+    let x3 = x.as_tensor().slice_assign(&[0..b, 1..2, 0..dim], &randn(&mut rng, &[b, 1, dim])).unwrap();
+    let y3 = att.forward(&x3, &c).unwrap();
+    let d1 = (y.narrow(1, 0, 1).unwrap() - y3.narrow(1, 0, 1).unwrap()).unwrap().abs().unwrap().max_all().unwrap();
+    assert!(d1.to_scalar::<f64>().unwrap() > 1e-6);
+}
+
+#[test]
+fn film_gradient() {
+    let mut rng = SplitMix64::new(10);
+    let (text, hidden, dim) = (3, 5, 4);
+    let mut named = linear_tensors(&mut rng, "l1", text, hidden);
+    named.extend(linear_tensors(&mut rng, "l2", hidden, 2 * dim));
+    let mut film = Film::new(tensors_vb(named), text, hidden, dim, 2).unwrap();
+    add_trained_expert(&mut rng, &mut film.l1, 1);
+    add_trained_expert(&mut rng, &mut film.l2, 2);
+    let (tx, x, c) = (var(&mut rng, &[2, text]), var(&mut rng, &[2, 3, dim]), var(&mut rng, &[2, 1]));
+    let w = randn(&mut rng, &[2, 3, dim]);
+    let (e1, e2) = (film.l1.library.newest().unwrap().clone(), film.l2.library.newest().unwrap().clone());
+    let vars = [("text", &tx), ("x", &x), ("c", &c), ("l1.A_new", &e1.a), ("l1.B_new", &e1.b), ("l2.B_new", &e2.b)];
+    check_grad("film", &vars, &|| weighted_sum(&film.forward(&tx, &x, &c)?, &w));
+}
+
+#[test]
+fn gmm_nll_gradient_and_value() {
+    let mut rng = SplitMix64::new(12);
+    let (b, k, a) = (3, 4, 2);
+    let (mu, sc, lg) = (var(&mut rng, &[b, k, a]), var(&mut rng, &[b, k, a]), var(&mut rng, &[b, k]));
+    let act = Var::from_tensor(&(randn(&mut rng, &[b, a]) * 0.5).unwrap().tanh().unwrap()).unwrap();
+    let vars = [("means", &mu), ("scales", &sc), ("logits", &lg), ("actions", &act)];
+    check_grad("gmm_nll", &vars, &|| Ok(gmm_nll(&mu, &sc, &lg, &act)?.sum_all()?));
+
+    // One mode, one dimension: the plain Gaussian NLL.
+    let t = |v: f64, s: &[usize]| Tensor::full(v, s, &Device::Cpu).unwrap();
+    let nll = gmm_nll(&t(0.3, &[1, 1, 1]), &t(0.2, &[1, 1, 1]), &t(5.0, &[1, 1]), &t(0.1, &[1, 1])).unwrap();
+    let (m, s) = (0.3f64.tanh(), (1.0 + 0.2f64.exp()).ln() + 1e-4);
+    let want = 0.5 * ((0.1 - m) / s).powi(2) + s.ln() + 0.5 * (2.0 * std::f64::consts::PI).ln();
+    assert!((nll.to_vec1::<f64>().unwrap()[0] - want).abs() < 1e-12);
+    // Far-away actions with tiny std stay finite (log-sum-exp).
+    let far = gmm_nll(&mu, &t(-30.0, &[b, k, a]), &lg, &t(0.99, &[b, a])).unwrap();
+    assert!(far.to_vec1::<f64>().unwrap().iter().all(|v| v.is_finite() && *v > 0.0));
+}
+
+#[test]
+fn mode_mean_takes_likeliest_mode() {
+    let means =
+        Tensor::new(&[[[0.1f64, 0.2], [0.5, -0.5], [1.0, 2.0]], [[3.0, 0.0], [0.0, 0.0], [-1.0, 1.0]]], &Device::Cpu)
+            .unwrap();
+    let logits = Tensor::new(&[[0.0f64, 2.0, 1.0], [5.0, 0.0, 4.0]], &Device::Cpu).unwrap();
+    let got: Vec<Vec<f64>> = mode_mean(&means, &logits).unwrap().to_vec2().unwrap();
+    assert_eq!(got, vec![vec![0.5f64.tanh(), (-0.5f64).tanh()], vec![3.0f64.tanh(), 0.0]]);
+}
+
+fn tiny_router(dropout: f64) -> Router {
+    let cfg = RouterConfig { input: 4, hidden: 5, groups: 2, experts: 4, top_k: 2, dropout };
+    Router::new(cfg, 13, DType::F64, &Device::Cpu).unwrap()
+}
+
+#[test]
+fn router_gradient() {
+    let mut rng = SplitMix64::new(14);
+    let router = tiny_router(0.5);
+    let r = var(&mut rng, &[3, 4]);
+    let w = randn(&mut rng, &[3, 8]);
+    let named = router.named_vars();
+    let mut vars: Vec<(&str, &Var)> = named.iter().map(|(n, v)| (n.as_str(), v)).collect();
+    vars.push(("r", &r));
+    // Same dropout mask at every evaluation: a fresh generator with the same seed.
+    check_grad("router", &vars, &|| weighted_sum(&router.forward(&r, Some(&mut SplitMix64::new(15)))?, &w));
+    let c: Vec<Vec<f64>> = router.forward(&r, Some(&mut SplitMix64::new(15))).unwrap().to_vec2().unwrap();
+    assert!(c.iter().flatten().all(|v| (0.0..=4.0).contains(v)), "2·sigmoid scaled by 1/(1−p) = 2 at most 4");
+}
+
+#[test]
+fn top_k_keeps_k_largest_per_group() {
+    let mut rng = SplitMix64::new(16);
+    let (groups, d, k) = (3, 5, 3);
+    let s = randn(&mut rng, &[4, groups * d]).abs().unwrap();
+    let kept: Vec<Vec<f64>> = top_k_per_group(&s, groups, k).unwrap().to_vec2().unwrap();
+    let orig: Vec<Vec<f64>> = s.to_vec2().unwrap();
+    for (row, o) in kept.iter().zip(&orig) {
+        for g in 0..groups {
+            let (kg, og) = (&row[g * d..(g + 1) * d], &o[g * d..(g + 1) * d]);
+            assert_eq!(kg.iter().filter(|v| **v != 0.0).count(), k);
+            let min_kept = kg.iter().filter(|v| **v != 0.0).fold(f64::INFINITY, |a, b| a.min(*b));
+            for (kv, ov) in kg.iter().zip(og) {
+                assert!(*kv == 0.0 && *ov <= min_kept || kv == ov);
+            }
+        }
+    }
+    // Ties go to the lower index; k ≥ D keeps everything.
+    let tie = Tensor::new(&[[1.0f64, 1.0, 1.0, 0.5, 1.0, 1.0]], &Device::Cpu).unwrap();
+    let t: Vec<Vec<f64>> = top_k_per_group(&tie, 2, 2).unwrap().to_vec2().unwrap();
+    assert_eq!(t, vec![vec![1.0, 1.0, 0.0, 0.0, 1.0, 1.0]]);
+    let all: Vec<Vec<f64>> = top_k_per_group(&tie, 2, 3).unwrap().to_vec2().unwrap();
+    assert_eq!(all, tie.to_vec2::<f64>().unwrap());
+}
+
+#[test]
+fn router_growth_keeps_old_scores() {
+    let mut rng = SplitMix64::new(17);
+    let mut router = tiny_router(0.0);
+    let r = randn(&mut rng, &[3, 4]);
+    let before: Vec<Vec<f64>> = router.scores(&r).unwrap().to_vec2().unwrap();
+    router.grow().unwrap();
+    assert_eq!(router.config().experts, 5);
+    let after: Vec<Vec<f64>> = router.scores(&r).unwrap().to_vec2().unwrap();
+    for (b, a) in before.iter().zip(&after) {
+        for g in 0..2 {
+            assert_eq!(&a[g * 5..g * 5 + 4], &b[g * 4..(g + 1) * 4], "old scores changed");
+            assert_eq!(a[g * 5 + 4], 1.0, "a new zero-initialised output scores 2·sigmoid(0)");
+        }
+    }
+    assert_eq!(router.forward(&r, None).unwrap().dims(), &[3, 10]);
+}
+
+#[test]
+fn pad_coefficients_per_group() {
+    let old = Tensor::new(&[[1.0f64, 2.0, 3.0, 4.0], [5.0, 6.0, 7.0, 8.0]], &Device::Cpu).unwrap();
+    let p: Vec<Vec<f64>> = pad_coefficients(&old, 2, 4).unwrap().to_vec2().unwrap();
+    assert_eq!(p, vec![vec![1.0, 2.0, 0.0, 0.0, 3.0, 4.0, 0.0, 0.0], vec![5.0, 6.0, 0.0, 0.0, 7.0, 8.0, 0.0, 0.0]]);
+    assert!(pad_coefficients(&old, 2, 1).is_err());
+    assert!(pad_coefficients(&old, 3, 4).is_err());
+}
