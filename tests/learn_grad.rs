@@ -9,6 +9,7 @@ use candle_core::{DType, Device, Tensor, Var};
 use candle_nn::VarBuilder;
 use dmpel::learn::attention::BlockCausalAttention;
 use dmpel::learn::film::Film;
+use dmpel::learn::frozen::frozen_linear;
 use dmpel::learn::gmm::{gmm_nll, mode_mean};
 use dmpel::learn::lora::LoraLinear;
 use dmpel::learn::ops::{gelu, layer_norm, softmax_last_dim, softplus};
@@ -165,6 +166,135 @@ fn lora_mixture_gradient() {
     let w2 = randn(&mut rng, &[2, 4]);
     let vars = [("x", &x2), ("A_new", &e.a), ("B_new", &e.b), ("c", &c)];
     check_grad("lora (B, d_in)", &vars, &|| weighted_sum(&l.forward(&x2, &c)?, &w2));
+}
+
+/// x·Wᵀ + b with candle's own ops, (…, d_in) → (…, d_out).
+fn plain_linear(x: &Tensor, w: &Tensor, b: Option<&Tensor>) -> Tensor {
+    let (d_out, d_in) = w.dims2().unwrap();
+    let mut out = x.dims().to_vec();
+    *out.last_mut().unwrap() = d_out;
+    let y = x.reshape(((), d_in)).unwrap().matmul(&w.t().unwrap()).unwrap().reshape(out).unwrap();
+    match b {
+        Some(b) => y.broadcast_add(b).unwrap(),
+        None => y,
+    }
+}
+
+fn max_abs_diff(a: &Tensor, b: &Tensor) -> f64 {
+    assert_eq!(a.dims(), b.dims());
+    let a = a.to_dtype(DType::F64).unwrap().flatten_all().unwrap().to_vec1::<f64>().unwrap();
+    let b = b.to_dtype(DType::F64).unwrap().flatten_all().unwrap().to_vec1::<f64>().unwrap();
+    a.iter().zip(&b).map(|(x, y)| (x - y).abs()).fold(0.0, f64::max)
+}
+
+/// `frozen_linear` equals x·Wᵀ + b (f64 to 1e-12, f32 to 1e-5; with and without bias;
+/// contiguous and strided x, W, b) and its x gradient matches central differences.
+#[test]
+fn frozen_linear_forward_and_x_gradient() {
+    let mut rng = SplitMix64::new(11);
+    let w = randn(&mut rng, &[4, 5]); // (d_out, d_in)
+    let b = randn(&mut rng, &[4]);
+    let x = randn(&mut rng, &[2, 3, 5]);
+    for bias in [Some(&b), None] {
+        let d = max_abs_diff(&frozen_linear(&x, &w, bias).unwrap(), &plain_linear(&x, &w, bias));
+        assert!(d < 1e-12, "f64 forward differs by {d:e} (bias {})", bias.is_some());
+        let x2 = x.get(1).unwrap(); // (T, d_in), contiguous from a non-zero offset
+        let d = max_abs_diff(&frozen_linear(&x2, &w, bias).unwrap(), &plain_linear(&x2, &w, bias));
+        assert!(d < 1e-12, "f64 2-D forward differs by {d:e}");
+    }
+    // Strided operands: x transposed, W a transposed view of a (d_in, d_out) tensor, b a
+    // column of a matrix (stride 3, offset 1).
+    let xs = randn(&mut rng, &[2, 5, 3]).transpose(1, 2).unwrap(); // (2, 3, 5), not contiguous
+    let ws = randn(&mut rng, &[5, 4]).t().unwrap(); // (4, 5), stride (1, 4)
+    let bs = randn(&mut rng, &[4, 3]).narrow(1, 1, 1).unwrap().squeeze(1).unwrap(); // (4), stride 3
+    assert!(!xs.is_contiguous() && !ws.is_contiguous() && !bs.is_contiguous());
+    let d = max_abs_diff(&frozen_linear(&xs, &ws, Some(&bs)).unwrap(), &plain_linear(&xs, &ws, Some(&bs)));
+    assert!(d < 1e-12, "strided forward differs by {d:e}");
+    // f32.
+    let (x32, w32, b32) =
+        (x.to_dtype(DType::F32).unwrap(), w.to_dtype(DType::F32).unwrap(), b.to_dtype(DType::F32).unwrap());
+    let y32 = frozen_linear(&x32, &w32, Some(&b32)).unwrap();
+    assert_eq!(y32.dtype(), DType::F32);
+    let d = max_abs_diff(&y32, &plain_linear(&x32, &w32, Some(&b32)));
+    assert!(d < 1e-5, "f32 forward differs by {d:e}");
+    // bf16 takes the custom op too (same kernels as the plain path).
+    let (x16, w16, b16) =
+        (x.to_dtype(DType::BF16).unwrap(), w.to_dtype(DType::BF16).unwrap(), b.to_dtype(DType::BF16).unwrap());
+    let d = max_abs_diff(&frozen_linear(&x16, &w16, Some(&b16)).unwrap(), &plain_linear(&x16, &w16, Some(&b16)));
+    assert!(d < 5e-2, "bf16 forward differs by {d:e}");
+    // Shape errors.
+    assert!(matches!(frozen_linear(&randn(&mut rng, &[2, 4]), &w, None), Err(LearnError::Shape { .. })));
+    assert!(matches!(frozen_linear(&x, &w, Some(&randn(&mut rng, &[5]))), Err(LearnError::Shape { .. })));
+    // Gradient w.r.t. x, (B, T, d_in) and (B, d_in).
+    let x3 = var(&mut rng, &[2, 3, 5]);
+    let wy3 = randn(&mut rng, &[2, 3, 4]);
+    check_grad("frozen_linear (B, T, d_in)", &[("x", &x3)], &|| weighted_sum(&frozen_linear(&x3, &w, Some(&b))?, &wy3));
+    let x2 = var(&mut rng, &[3, 5]);
+    let wy2 = randn(&mut rng, &[3, 4]);
+    check_grad("frozen_linear (B, d_in)", &[("x", &x2)], &|| weighted_sum(&frozen_linear(&x2, &w, None)?, &wy2));
+}
+
+/// The backward of `frozen_linear` does no work for W and b: even when they are `Var`s the
+/// grad store holds no entry for them, while x's gradient is grad_y · W. candle's plain
+/// matmul, by contrast, stores a gradient for a frozen (non-Var) W.
+#[test]
+fn frozen_linear_backward_skips_weight() {
+    let mut rng = SplitMix64::new(12);
+    let x = var(&mut rng, &[2, 3, 5]);
+    let w = var(&mut rng, &[4, 5]);
+    let b = var(&mut rng, &[4]);
+    let wy = randn(&mut rng, &[2, 3, 4]);
+    let y = frozen_linear(&x, &w, Some(&b)).unwrap();
+    let grads = weighted_sum(&y, &wy).unwrap().backward().unwrap();
+    assert!(grads.get(w.as_tensor()).is_none(), "frozen_linear stored a gradient for W");
+    assert!(grads.get(b.as_tensor()).is_none(), "frozen_linear stored a gradient for b");
+    // d(Σ y·wy)/dx = wy · W.
+    let expected = wy.reshape((6, 4)).unwrap().matmul(w.as_tensor()).unwrap().reshape((2, 3, 5)).unwrap();
+    let d = max_abs_diff(grads.get(x.as_tensor()).unwrap(), &expected);
+    assert!(d < 1e-12, "x gradient differs by {d:e}");
+    // The composition candle's matmul backward uses: a gradient for the plain W is computed.
+    let w0 = w.as_tensor().copy().unwrap().detach();
+    let w0t = w0.t().unwrap(); // the matmul's rhs, the tensor the store keys W's gradient by
+    let y0 = x.reshape((6, 5)).unwrap().matmul(&w0t).unwrap().reshape((2, 3, 4)).unwrap();
+    let grads = weighted_sum(&y0, &wy).unwrap().backward().unwrap();
+    assert!(grads.get(&w0t).is_some(), "candle no longer computes the frozen W's gradient");
+    // LoraLinear's base path goes through frozen_linear: x's gradient is unchanged.
+    let l = LoraLinear::from_base(w0.clone(), Some(b.as_tensor().clone()), 2, false).unwrap();
+    let c = Tensor::zeros((2, 0), DType::F64, &Device::Cpu).unwrap();
+    let grads = weighted_sum(&l.forward(&x, &c).unwrap(), &wy).unwrap().backward().unwrap();
+    let d = max_abs_diff(grads.get(x.as_tensor()).unwrap(), &expected);
+    assert!(d < 1e-12, "LoraLinear x gradient differs by {d:e}");
+}
+
+/// Forward + backward time of the base path, plain matmul vs `frozen_linear` (printed, not
+/// asserted): `cargo test --test learn_grad frozen_linear_timing -- --ignored --nocapture`.
+#[test]
+#[ignore = "timing, run by hand"]
+fn frozen_linear_timing() {
+    let mut rng = SplitMix64::new(13);
+    let (m, d_in, d_out) = (2048, 512, 512);
+    let x = Var::from_tensor(&rng.normal_tensor(&[m, d_in], DType::F32, &Device::Cpu).unwrap()).unwrap();
+    let w = rng.normal_tensor(&[d_out, d_in], DType::F32, &Device::Cpu).unwrap();
+    let b = rng.normal_tensor(&[d_out], DType::F32, &Device::Cpu).unwrap();
+    let wy = rng.normal_tensor(&[m, d_out], DType::F32, &Device::Cpu).unwrap();
+    let reps = 20;
+    let time = |f: &dyn Fn() -> Tensor, backward: bool| {
+        let run = || {
+            let y = f();
+            if backward {
+                weighted_sum(&y, &wy).unwrap().backward().unwrap();
+            }
+        };
+        run(); // warm-up
+        let t0 = std::time::Instant::now();
+        (0..reps).for_each(|_| run());
+        t0.elapsed().as_secs_f64() * 1e3 / reps as f64
+    };
+    let plain = || plain_linear(&x, &w, Some(&b));
+    let frozen = || frozen_linear(&x, &w, Some(&b)).unwrap();
+    let (pf, ff) = (time(&plain, false), time(&frozen, false));
+    let (pb, fb) = (time(&plain, true), time(&frozen, true));
+    println!("({m}x{d_in}) x ({d_out}x{d_in})^T + b, f32, ms/iter: forward plain {pf:.2} frozen_linear {ff:.2}; forward+backward plain {pb:.2} frozen_linear {fb:.2}");
 }
 
 /// The forward is the formula of METHOD.md §3, computed here sample by sample.

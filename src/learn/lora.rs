@@ -12,6 +12,7 @@
 use candle_core::{DType, Device, Tensor, Var};
 use candle_nn::VarBuilder;
 
+use super::frozen::frozen_linear;
 use super::rng::SplitMix64;
 use super::{shape_err, LearnError, Result};
 
@@ -221,14 +222,12 @@ impl LoraLinear {
             3 => (x.clone(), false),
             n => return Err(shape_err("lora forward", format!("x must be (B, T, d_in) or (B, d_in), got rank {n}"))),
         };
-        let (b, t, d_in) = x3.dims3()?;
+        let (b, _, d_in) = x3.dims3()?;
         if d_in != cfg.d_in {
             return Err(shape_err("lora forward", format!("x has {d_in} features, layer expects {}", cfg.d_in)));
         }
-        let mut y = x3.reshape((b * t, d_in))?.matmul(&self.weight.t()?)?.reshape((b, t, cfg.d_out))?; // (B, T, d_out)
-        if let Some(b0) = &self.bias {
-            y = y.broadcast_add(b0)?;
-        }
+        // Frozen base: backward computes no gradient for W0 or b0 (see `super::frozen`).
+        let mut y = frozen_linear(&x3, &self.weight, self.bias.as_ref())?; // (B, T, d_out)
         let experts = self.library.expert_tensors();
         let d = experts.len();
         let (cb, cd) = c.dims2()?;

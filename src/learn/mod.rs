@@ -3,7 +3,8 @@
 //!
 //! Every piece here is built from candle tensor ops that have a backward pass. candle
 //! 0.11's fused `candle_nn::ops::{softmax_last_dim, layer_norm, rms_norm}` have none
-//! (their backward returns `BackwardNotSupported`), so [`ops`] re-implements them; the
+//! (built with `apply_op*_no_bwd`: `backward()` succeeds and their inputs silently get no
+//! gradient), so [`ops`] re-implements them; the
 //! tests in `tests/learn_grad.rs` check each gradient against central finite differences.
 //!
 //! | module | what it is |
@@ -15,12 +16,13 @@
 //! | [`gmm`] | the Gaussian-mixture action loss and the inference mode mean |
 //! | [`film`] | FiLM fusion: gamma, beta from the text embedding |
 //! | [`attention`] | block-causal multi-head self-attention with LoRA-mixture q and v |
+//! | [`frozen`] | `frozen_linear`: x·Wᵀ + b whose backward computes no gradient for W, b |
 //!
-//! Not here yet: the training loop, the optimiser, checkpoints and a matmul that skips
-//! the gradient of frozen weights (candle computes it and throws it away).
+//! Not here yet: the policy, the training loop, the optimiser and checkpoints.
 
 pub mod attention;
 pub mod film;
+pub mod frozen;
 pub mod gmm;
 pub mod lora;
 pub mod ops;

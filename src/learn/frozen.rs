@@ -1,0 +1,152 @@
+//! `frozen_linear`: y = x·Wᵀ + b for a frozen weight W (d_out, d_in) and bias b (d_out),
+//! whose backward pass returns the gradient for x only (grad_x = grad_y · W).
+//!
+//! candle 0.11's matmul backward computes the gradient of both operands, even when one is
+//! a plain `Tensor` that no `Var` depends on, so a frozen base weight costs a full extra
+//! matmul (and a grad-store entry) per backward pass. This custom op skips it: its `bwd`
+//! returns `None` for W and b.
+//!
+//! The CPU forward calls candle's own CPU kernels on the storages: the matmul (the weight
+//! read transposed through its layout, no copy), then the broadcast bias add, so it costs
+//! what `x.matmul(&w.t())?.broadcast_add(b)` costs. Float dtypes on the CPU take the
+//! custom op; other devices (CUDA, Metal) fall back to that plain composition (correct,
+//! but the W gradient is computed and discarded as before): no GPU forward is written.
+
+use candle_core::backend::BackendStorage;
+use candle_core::op::Add;
+use candle_core::{CpuStorage, CustomOp2, CustomOp3, DType, Layout, Shape, Tensor};
+
+use super::{shape_err, Result};
+
+/// y = x·Wᵀ + b; x (…, d_in), w (d_out, d_in), b (d_out) → y (…, d_out). Backward gives
+/// the gradient of x only; W and b get none (no grad-store entry, no work).
+pub fn frozen_linear(x: &Tensor, w: &Tensor, b: Option<&Tensor>) -> Result<Tensor> {
+    let (d_out, d_in) = w.dims2()?;
+    let dims = x.dims();
+    if dims.last() != Some(&d_in) {
+        return Err(shape_err("frozen_linear", format!("x is {:?}, weight expects {d_in} features", dims)));
+    }
+    if let Some(b) = b {
+        if b.dims() != [d_out] {
+            return Err(shape_err("frozen_linear", format!("bias is {:?}, expected [{d_out}]", b.dims())));
+        }
+    }
+    let mut out_dims = dims.to_vec();
+    if let Some(last) = out_dims.last_mut() {
+        *last = d_out;
+    }
+    let m = x.elem_count() / d_in.max(1);
+    let custom = x.device().is_cpu()
+        && matches!(x.dtype(), DType::F16 | DType::BF16 | DType::F32 | DType::F64)
+        && w.dtype() == x.dtype()
+        && b.is_none_or(|b| b.dtype() == x.dtype());
+    let x2 = x.reshape((m, d_in))?; // (M, d_in); copies only if x is not contiguous
+    let y2 = if custom {
+        match b {
+            Some(b) => x2.apply_op3_arc(w, b, std::sync::Arc::new(Box::new(FrozenLinear)))?,
+            None => x2.apply_op2_arc(w, std::sync::Arc::new(Box::new(FrozenLinear)))?,
+        }
+    } else {
+        let y = x2.matmul(&w.t()?)?;
+        match b {
+            Some(b) => y.broadcast_add(b)?,
+            None => y,
+        }
+    };
+    Ok(y2.reshape(out_dims)?)
+}
+
+/// The op: arg1 x (M, d_in), arg2 w (d_out, d_in), optional arg3 b (d_out).
+struct FrozenLinear;
+
+impl FrozenLinear {
+    fn fwd(
+        &self,
+        x: &CpuStorage,
+        lx: &Layout,
+        w: &CpuStorage,
+        lw: &Layout,
+        b: Option<(&CpuStorage, &Layout)>,
+    ) -> candle_core::Result<(CpuStorage, Shape)> {
+        let (m, k) = match lx.dims() {
+            [m, k] => (*m, *k),
+            d => candle_core::bail!("frozen_linear: x must be 2-D here, got {d:?}"),
+        };
+        let (n, kw) = match lw.dims() {
+            [n, kw] => (*n, *kw),
+            d => candle_core::bail!("frozen_linear: weight must be 2-D, got {d:?}"),
+        };
+        if k != kw {
+            candle_core::bail!("frozen_linear: x has {k} features, weight has {kw}");
+        }
+        // Wᵀ (d_in, d_out) as a transposed view of W's layout: candle's CPU gemm reads it
+        // in place.
+        let lwt = lw.transpose(0, 1)?;
+        let mut y = x.matmul(w, (1, m, n, k), lx, &lwt)?; // contiguous (M, d_out)
+        if let Some((bs, lb)) = b {
+            // + b broadcast over rows, with candle's CPU binary kernel.
+            y = y.binary_impl::<Add>(bs, &Layout::contiguous((m, n)), &lb.broadcast_as((m, n))?)?;
+        }
+        Ok((y, Shape::from((m, n))))
+    }
+}
+
+/// grad_x = grad_y · W, (M, d_out)·(d_out, d_in); nothing for W.
+fn grad_x(w: &Tensor, grad_res: &Tensor) -> candle_core::Result<Tensor> {
+    grad_res.matmul(w)
+}
+
+impl CustomOp2 for FrozenLinear {
+    fn name(&self) -> &'static str {
+        "frozen-linear"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> candle_core::Result<(CpuStorage, Shape)> {
+        self.fwd(s1, l1, s2, l2, None)
+    }
+
+    fn bwd(
+        &self,
+        _x: &Tensor,
+        w: &Tensor,
+        _res: &Tensor,
+        grad_res: &Tensor,
+    ) -> candle_core::Result<(Option<Tensor>, Option<Tensor>)> {
+        Ok((Some(grad_x(w, grad_res)?), None))
+    }
+}
+
+impl CustomOp3 for FrozenLinear {
+    fn name(&self) -> &'static str {
+        "frozen-linear-bias"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+        s3: &CpuStorage,
+        l3: &Layout,
+    ) -> candle_core::Result<(CpuStorage, Shape)> {
+        self.fwd(s1, l1, s2, l2, Some((s3, l3)))
+    }
+
+    fn bwd(
+        &self,
+        _x: &Tensor,
+        w: &Tensor,
+        _b: &Tensor,
+        _res: &Tensor,
+        grad_res: &Tensor,
+    ) -> candle_core::Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+        Ok((Some(grad_x(w, grad_res)?), None, None))
+    }
+}
