@@ -116,16 +116,14 @@ fn convert_libero(
 ) -> Result<Outcome, ConvertError> {
     let plan = libero::plan(input)?;
     let output = out_dir.join(output_name(input));
-    if output.exists() {
+    // With --overwrite the output is rewritten whatever it holds: no need to hash first.
+    if output.exists() && !opts.overwrite {
         let sha = sha256_file(input).map_err(|e| ConvertError::Read(input.into(), e))?;
-        let same = PreparedFile::open(&output).ok().is_some_and(|f| f.info().get("source_sha256") == Some(&sha));
-        if same && !opts.overwrite {
+        if PreparedFile::open(&output).ok().is_some_and(|f| f.info().get("source_sha256") == Some(&sha)) {
             progress(plan.data_bytes);
             return Ok(Outcome::UpToDate { output });
         }
-        if !opts.overwrite {
-            return Err(ConvertError::Exists(output));
-        }
+        return Err(ConvertError::Exists(output));
     }
     let werr = |e: String| ConvertError::Write(output.clone(), e);
     let tmp = tempfile::Builder::new()

@@ -116,6 +116,16 @@ fn s(p: &Path) -> &str {
     p.to_str().unwrap()
 }
 
+/// `cache-embeddings` with no `--weights`, searching the HF cache at `hub`.
+fn cache_without_weights(prepared: &Path, hub: &Path) -> std::process::Output {
+    std::process::Command::new(bin())
+        .args(["cache-embeddings", s(prepared)])
+        .env("HF_HUB_CACHE", hub)
+        .env("HDF5_USE_FILE_LOCKING", "FALSE")
+        .output()
+        .unwrap()
+}
+
 fn cache_path(prepared: &Path) -> PathBuf {
     prepared.with_file_name(format!("{}_demo.clip.mcap", task_name()))
 }
@@ -267,12 +277,7 @@ fn missing_and_wrong_weights_fail_with_a_hint() {
     let tmp = tempfile::tempdir().unwrap();
     let p = prepared(tmp.path());
     // no --weights and an empty HF cache
-    let o = std::process::Command::new(bin())
-        .args(["cache-embeddings", s(&p)])
-        .env("HF_HUB_CACHE", tmp.path().join("hub"))
-        .env("HDF5_USE_FILE_LOCKING", "FALSE")
-        .output()
-        .unwrap();
+    let o = cache_without_weights(&p, &tmp.path().join("hub"));
     assert_eq!(o.status.code(), Some(1));
     assert!(stderr(&o).contains("no CLIP weights found"), "{}", stderr(&o));
     assert!(stderr(&o).contains("hint: pass --weights DIR"), "{}", stderr(&o));
@@ -371,12 +376,7 @@ fn weights_are_found_in_the_hugging_face_cache() {
     std::fs::create_dir_all(repo.join("refs")).unwrap();
     std::fs::write(repo.join("refs").join("main"), "0123abcd").unwrap();
     let p = prepared(tmp.path());
-    let o = std::process::Command::new(bin())
-        .args(["cache-embeddings", s(&p)])
-        .env("HF_HUB_CACHE", tmp.path().join("hub"))
-        .env("HDF5_USE_FILE_LOCKING", "FALSE")
-        .output()
-        .unwrap();
+    let o = cache_without_weights(&p, &tmp.path().join("hub"));
     assert!(o.status.success(), "{}", stderr(&o));
     let f = CacheFile::open(cache_path(&p)).unwrap();
     let w = repo.join("snapshots").join("0123abcd").join("model.safetensors");

@@ -77,19 +77,21 @@ def learn_merges(texts, n):
             break
         best = min(pairs, key=lambda p: (-pairs[p], p))
         merges.append(best)
-        new = {}
-        for sym, f in vocab.items():
-            out, i = [], 0
-            while i < len(sym):
-                if i + 1 < len(sym) and (sym[i], sym[i + 1]) == best:
-                    out.append(sym[i] + sym[i + 1])
-                    i += 2
-                else:
-                    out.append(sym[i])
-                    i += 1
-            new[tuple(out)] = f
-        vocab = new
+        vocab = {tuple(merge_pair(sym, best)): f for sym, f in vocab.items()}
     return merges
+
+
+def merge_pair(sym, pair):
+    """Symbols with every adjacent occurrence of `pair` merged, left to right."""
+    out, i = [], 0
+    while i < len(sym):
+        if i + 1 < len(sym) and (sym[i], sym[i + 1]) == pair:
+            out.append(sym[i] + sym[i + 1])
+            i += 2
+        else:
+            out.append(sym[i])
+            i += 1
+    return out
 
 
 def bpe(word, ranks):
@@ -100,15 +102,7 @@ def bpe(word, ranks):
         best = min(pairs, key=lambda p: ranks.get(p, float("inf")))
         if best not in ranks:
             break
-        out, i = [], 0
-        while i < len(sym):
-            if i + 1 < len(sym) and (sym[i], sym[i + 1]) == best:
-                out.append(sym[i] + sym[i + 1])
-                i += 2
-            else:
-                out.append(sym[i])
-                i += 1
-        sym = out
+        sym = merge_pair(sym, best)
     return sym
 
 
