@@ -44,6 +44,11 @@ impl CdrWriter {
         self.buf.push(v);
     }
 
+    pub fn u16(&mut self, v: u16) {
+        self.align(2);
+        self.buf.extend_from_slice(&v.to_le_bytes());
+    }
+
     pub fn u32(&mut self, v: u32) {
         self.align(4);
         self.buf.extend_from_slice(&v.to_le_bytes());
@@ -122,6 +127,12 @@ impl<'a> CdrReader<'a> {
         Ok(self.take(1)?[0])
     }
 
+    pub fn u16(&mut self) -> Result<u16, CdrError> {
+        self.align(2);
+        let b = self.take(2)?;
+        Ok(u16::from_le_bytes([b[0], b[1]]))
+    }
+
     pub fn u32(&mut self) -> Result<u32, CdrError> {
         self.align(4);
         let b = self.take(4)?;
@@ -193,6 +204,18 @@ mod tests {
         assert_eq!(r.primitive_seq(8), Ok(&f[..]));
         assert_eq!(r.u32_seq(), Ok(vec![128, 3]));
         assert_eq!(r.finish(), Ok(()));
+    }
+
+    #[test]
+    fn u16_is_aligned_to_2() {
+        let mut w = CdrWriter::with_capacity(8);
+        w.u8(1);
+        w.u16(0xbeef);
+        w.u32(7);
+        let msg = w.finish();
+        assert_eq!(&msg[4..12], &[1, 0, 0xef, 0xbe, 7, 0, 0, 0]);
+        let mut r = CdrReader::new(&msg).expect("header");
+        assert_eq!((r.u8(), r.u16(), r.u32()), (Ok(1), Ok(0xbeef), Ok(7)));
     }
 
     #[test]

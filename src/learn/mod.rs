@@ -1,5 +1,6 @@
 //! The learner's numeric building blocks (issue 5): differentiable ops, the LoRA expert
-//! library layer, the router, the GMM loss, FiLM and block-causal attention.
+//! library layer, the router, the GMM loss, FiLM and block-causal attention, the
+//! coefficient-replay buffer, EWC, learning-rate schedules.
 //!
 //! Every piece here is built from candle tensor ops that have a backward pass. candle
 //! 0.11's fused `candle_nn::ops::{softmax_last_dim, layer_norm, rms_norm}` have none
@@ -17,17 +18,23 @@
 //! | [`film`] | FiLM fusion: gamma, beta from the text embedding |
 //! | [`attention`] | block-causal multi-head self-attention with LoRA-mixture q and v |
 //! | [`frozen`] | `frozen_linear`: x·Wᵀ + b whose backward computes no gradient for W, b |
+//! | [`replay`] | the coefficient-replay buffer: f16 inputs, top-k (index, f16) coefficients, saved as MCAP |
+//! | [`ewc`] | online EWC: Fisher accumulation, consolidation, the quadratic penalty, safetensors state |
+//! | [`schedule`] | learning-rate schedules (cosine, one-cycle) and gradient-norm clipping |
 //!
 //! Not here yet: the policy, the training loop, the optimiser and checkpoints.
 
 pub mod attention;
+pub mod ewc;
 pub mod film;
 pub mod frozen;
 pub mod gmm;
 pub mod lora;
 pub mod ops;
+pub mod replay;
 pub mod rng;
 pub mod router;
+pub mod schedule;
 
 /// Errors of the learner's building blocks.
 #[derive(Debug, thiserror::Error)]
@@ -42,6 +49,9 @@ pub enum LearnError {
         "{op}: no room for expert {index}: {existing} existing experts already span the {dim}-dimensional space of A"
     )]
     LibraryFull { op: &'static str, index: usize, existing: usize, dim: usize },
+    /// A file the learner reads or writes (replay buffer, EWC state): what is wrong, and where.
+    #[error("{}: {msg}", path.display())]
+    File { path: std::path::PathBuf, msg: String },
 }
 
 pub type Result<T> = std::result::Result<T, LearnError>;
