@@ -11,7 +11,7 @@
 //! token activations entering one block can be returned (the "tap").
 
 use candle_core::{DType, Device, IndexOp, Module, Tensor};
-use candle_nn::{layer_norm, linear, linear_no_bias, LayerNorm, LayerNormConfig, Linear, VarBuilder};
+use candle_nn::{linear, linear_no_bias, Linear, VarBuilder};
 use serde::{Deserialize, Serialize};
 
 /// Sizes of the image tower (HF `vision_config`). Defaults: ViT-B/16.
@@ -146,8 +146,43 @@ impl ClipConfig {
 fn activation(name: &str, x: &Tensor) -> candle_core::Result<Tensor> {
     match name {
         "gelu" => x.gelu_erf(),
-        // quick_gelu: x · sigmoid(1.702 x)
-        _ => x * candle_nn::ops::sigmoid(&(x * 1.702)?)?,
+        // quick_gelu: x · sigmoid(1.702 x), sigmoid written as 1 / (1 + e^-z) (differentiable)
+        _ => x * ((x * -1.702)?.exp()? + 1.0)?.recip()?,
+    }
+}
+
+fn lerr(e: crate::learn::LearnError) -> candle_core::Error {
+    match e {
+        crate::learn::LearnError::Candle(e) => e,
+        other => candle_core::Error::Msg(other.to_string()),
+    }
+}
+
+/// Layer norm with HF's `weight`/`bias`. Inference uses candle's fused kernel; with
+/// `differentiable` (pretraining the towers) the op-by-op form, since the fused one has
+/// no backward pass.
+#[derive(Clone)]
+struct Norm {
+    weight: Tensor,
+    bias: Tensor,
+    eps: f64,
+}
+
+impl Norm {
+    fn new(d: usize, eps: f64, vb: VarBuilder) -> candle_core::Result<Self> {
+        Ok(Norm {
+            weight: vb.get_with_hints(d, "weight", candle_nn::Init::Const(1.0))?,
+            bias: vb.get_with_hints(d, "bias", candle_nn::Init::Const(0.0))?,
+            eps,
+        })
+    }
+
+    fn forward(&self, x: &Tensor, differentiable: bool) -> candle_core::Result<Tensor> {
+        if differentiable {
+            crate::learn::ops::layer_norm(x, &self.weight, &self.bias, self.eps).map_err(lerr)
+        } else {
+            candle_nn::ops::layer_norm(&x.contiguous()?, &self.weight, &self.bias, self.eps as f32)
+        }
     }
 }
 
@@ -172,7 +207,7 @@ impl Attention {
     }
 
     /// x: (B, N, D); mask: (N, N) added to the scores, or none.
-    fn forward(&self, x: &Tensor, mask: Option<&Tensor>) -> candle_core::Result<Tensor> {
+    fn forward(&self, x: &Tensor, mask: Option<&Tensor>, differentiable: bool) -> candle_core::Result<Tensor> {
         let (b, n, d) = x.dims3()?;
         let hd = d / self.heads;
         let split = |t: Tensor| t.reshape((b, n, self.heads, hd))?.transpose(1, 2)?.contiguous(); // (B, H, N, hd)
@@ -183,7 +218,11 @@ impl Attention {
         if let Some(m) = mask {
             scores = scores.broadcast_add(m)?;
         }
-        let p = candle_nn::ops::softmax_last_dim(&scores)?;
+        let p = if differentiable {
+            crate::learn::ops::softmax_last_dim(&scores).map_err(lerr)?
+        } else {
+            candle_nn::ops::softmax_last_dim(&scores)?
+        };
         let y = p.matmul(&v)?.transpose(1, 2)?.reshape((b, n, d))?; // (B, N, D)
         self.out.forward(&y)
     }
@@ -191,31 +230,33 @@ impl Attention {
 
 /// Pre-norm transformer block: x + attn(ln1 x), then x + mlp(ln2 x).
 struct Block {
-    ln1: LayerNorm,
+    ln1: Norm,
     attn: Attention,
-    ln2: LayerNorm,
+    ln2: Norm,
     fc1: Linear,
     fc2: Linear,
     act: String,
+    differentiable: bool,
 }
 
 impl Block {
     fn new(d: usize, inter: usize, heads: usize, eps: f64, act: &str, vb: VarBuilder) -> candle_core::Result<Self> {
-        let ln = LayerNormConfig { eps, ..Default::default() };
         Ok(Block {
-            ln1: layer_norm(d, ln, vb.pp("layer_norm1"))?,
+            ln1: Norm::new(d, eps, vb.pp("layer_norm1"))?,
             attn: Attention::new(d, heads, vb.pp("self_attn"))?,
-            ln2: layer_norm(d, ln, vb.pp("layer_norm2"))?,
+            ln2: Norm::new(d, eps, vb.pp("layer_norm2"))?,
             fc1: linear(d, inter, vb.pp("mlp").pp("fc1"))?,
             fc2: linear(inter, d, vb.pp("mlp").pp("fc2"))?,
             act: act.to_string(),
+            differentiable: false,
         })
     }
 
     /// x: (B, N, D) → (B, N, D)
     fn forward(&self, x: &Tensor, mask: Option<&Tensor>) -> candle_core::Result<Tensor> {
-        let x = (x + self.attn.forward(&self.ln1.forward(x)?, mask)?)?;
-        let h = activation(&self.act, &self.fc1.forward(&self.ln2.forward(&x)?)?)?;
+        let diff = self.differentiable;
+        let x = (x + self.attn.forward(&self.ln1.forward(x, diff)?, mask, diff)?)?;
+        let h = activation(&self.act, &self.fc1.forward(&self.ln2.forward(&x, diff)?)?)?;
         x + self.fc2.forward(&h)?
     }
 }
@@ -246,10 +287,11 @@ pub struct ClipVision {
     patch: Tensor, // (D, 3·p·p)
     class: Tensor, // (D)
     pos: Tensor,   // (g0² + 1, D)
-    pre_ln: LayerNorm,
+    pre_ln: Norm,
     layers: Vec<Block>,
-    post_ln: LayerNorm,
+    post_ln: Norm,
     projection: Linear,
+    differentiable: bool,
 }
 
 impl ClipVision {
@@ -260,14 +302,14 @@ impl ClipVision {
         let g0 = v.image_size / v.patch_size;
         let vm = vb.pp("vision_model");
         let emb = vm.pp("embeddings");
-        let ln = LayerNormConfig { eps: v.layer_norm_eps, ..Default::default() };
+        let eps = v.layer_norm_eps;
         let patch = emb.get((d, 3, v.patch_size, v.patch_size), "patch_embedding.weight")?;
         Ok(ClipVision {
             cfg: v.clone(),
             patch: patch.reshape((d, 3 * v.patch_size * v.patch_size))?,
             class: emb.get(d, "class_embedding")?,
             pos: emb.get((g0 * g0 + 1, d), "position_embedding.weight")?,
-            pre_ln: layer_norm(d, ln, vm.pp("pre_layrnorm"))?,
+            pre_ln: Norm::new(d, eps, vm.pp("pre_layrnorm"))?,
             layers: blocks(
                 v.num_hidden_layers,
                 d,
@@ -277,13 +319,21 @@ impl ClipVision {
                 &v.hidden_act,
                 vm.pp("encoder").pp("layers"),
             )?,
-            post_ln: layer_norm(d, ln, vm.pp("post_layernorm"))?,
+            post_ln: Norm::new(d, eps, vm.pp("post_layernorm"))?,
             projection: linear_no_bias(d, cfg.projection_dim, vb.pp("visual_projection"))?,
+            differentiable: false,
         })
     }
 
     pub fn config(&self) -> &VisionConfig {
         &self.cfg
+    }
+
+    /// Use op-by-op layer norm and softmax (with a backward pass) instead of candle's
+    /// fused kernels: needed when the tower is trained (pretraining).
+    pub fn set_differentiable(&mut self, on: bool) {
+        self.differentiable = on;
+        self.layers.iter_mut().for_each(|l| l.differentiable = on);
     }
 
     /// Position embeddings for a `g`×`g` patch grid: (g² + 1, D).
@@ -325,7 +375,7 @@ impl ClipVision {
         let x = patches.broadcast_matmul(&self.patch.t()?)?; // (B, g², D)
         let cls = self.class.reshape((1, 1, d))?.broadcast_as((b, 1, d))?;
         let x = Tensor::cat(&[&cls, &x], 1)?.broadcast_add(&self.positions(g)?)?; // (B, g²+1, D)
-        let mut x = self.pre_ln.forward(&x)?;
+        let mut x = self.pre_ln.forward(&x, self.differentiable)?;
         let mut tapped = None;
         for (i, layer) in self.layers.iter().enumerate() {
             if tap == Some(i) {
@@ -333,7 +383,7 @@ impl ClipVision {
             }
             x = layer.forward(&x, None)?;
         }
-        let pooled = self.post_ln.forward(&x.i((.., 0))?)?; // (B, D)
+        let pooled = self.post_ln.forward(&x.i((.., 0))?, self.differentiable)?; // (B, D)
         Ok(VisionOutput { pooled, tap: tapped })
     }
 
@@ -375,8 +425,9 @@ pub struct ClipText {
     tokens: Tensor,    // (V, D)
     positions: Tensor, // (max_pos, D)
     layers: Vec<Block>,
-    final_ln: LayerNorm,
+    final_ln: Norm,
     projection: Linear,
+    differentiable: bool,
 }
 
 impl ClipText {
@@ -398,13 +449,16 @@ impl ClipText {
                 &t.hidden_act,
                 tm.pp("encoder").pp("layers"),
             )?,
-            final_ln: layer_norm(
-                d,
-                LayerNormConfig { eps: t.layer_norm_eps, ..Default::default() },
-                tm.pp("final_layer_norm"),
-            )?,
+            final_ln: Norm::new(d, t.layer_norm_eps, tm.pp("final_layer_norm"))?,
             projection: linear_no_bias(d, cfg.projection_dim, vb.pp("text_projection"))?,
+            differentiable: false,
         })
+    }
+
+    /// See [`ClipVision::set_differentiable`].
+    pub fn set_differentiable(&mut self, on: bool) {
+        self.differentiable = on;
+        self.layers.iter_mut().for_each(|l| l.differentiable = on);
     }
 
     /// ids: one row of token ids per text, all of the same length. Returns the projected
@@ -432,7 +486,7 @@ impl ClipText {
         for layer in &self.layers {
             x = layer.forward(&x, Some(&mask))?;
         }
-        let x = self.final_ln.forward(&x)?;
+        let x = self.final_ln.forward(&x, self.differentiable)?;
         let eos: Vec<u32> = ids
             .iter()
             .enumerate()

@@ -4,7 +4,9 @@
 //! softmax is [`super::ops::softmax_last_dim`] (differentiable).
 
 use candle_core::{DType, Device, Tensor};
-use candle_nn::{Linear, Module, VarBuilder};
+use candle_nn::VarBuilder;
+
+use super::frozen::Lin;
 
 use super::lora::{LoraConfig, LoraLinear};
 use super::ops::softmax_last_dim;
@@ -13,9 +15,9 @@ use super::{shape_err, Result};
 #[derive(Clone, Debug)]
 pub struct BlockCausalAttention {
     pub q: LoraLinear,
-    pub k: Linear,
+    pub k: Lin,
     pub v: LoraLinear,
-    pub out: Linear,
+    pub out: Lin,
     heads: usize,
     tokens_per_step: usize,
 }
@@ -31,8 +33,8 @@ impl BlockCausalAttention {
         }
         let q = LoraLinear::new(vb.pp("q"), LoraConfig::new(dim, dim, rank), true)?;
         let v = LoraLinear::new(vb.pp("v"), LoraConfig::new(dim, dim, rank), true)?;
-        let k = candle_nn::linear(dim, dim, vb.pp("k"))?;
-        let out = candle_nn::linear(dim, dim, vb.pp("out"))?;
+        let k = Lin::new(vb.pp("k"), dim, dim, true)?;
+        let out = Lin::new(vb.pp("out"), dim, dim, true)?;
         Ok(BlockCausalAttention { q, k, v, out, heads, tokens_per_step })
     }
 

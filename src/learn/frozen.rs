@@ -56,6 +56,40 @@ pub fn frozen_linear(x: &Tensor, w: &Tensor, b: Option<&Tensor>) -> Result<Tenso
     Ok(y2.reshape(out_dims)?)
 }
 
+/// y = x·Wᵀ + b with gradients for x, W and b (candle's matmul): for trained layers.
+pub fn trainable_linear(x: &Tensor, w: &Tensor, b: Option<&Tensor>) -> Result<Tensor> {
+    let y = x.broadcast_matmul(&w.t()?)?;
+    Ok(match b {
+        Some(b) => y.broadcast_add(b)?,
+        None => y,
+    })
+}
+
+/// A linear layer (PyTorch layout) that is either trained ([`trainable_linear`]) or
+/// frozen ([`frozen_linear`], no gradient work for its weights).
+#[derive(Clone, Debug)]
+pub struct Lin {
+    pub weight: Tensor,       // (d_out, d_in)
+    pub bias: Option<Tensor>, // (d_out)
+    pub trainable: bool,
+}
+
+impl Lin {
+    pub fn new(vb: candle_nn::VarBuilder, d_in: usize, d_out: usize, with_bias: bool) -> Result<Self> {
+        let weight = vb.get((d_out, d_in), "weight")?;
+        let bias = if with_bias { Some(vb.get(d_out, "bias")?) } else { None };
+        Ok(Lin { weight, bias, trainable: false })
+    }
+
+    pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        if self.trainable {
+            trainable_linear(x, &self.weight, self.bias.as_ref())
+        } else {
+            frozen_linear(x, &self.weight, self.bias.as_ref())
+        }
+    }
+}
+
 /// The op: arg1 x (M, d_in), arg2 w (d_out, d_in), optional arg3 b (d_out).
 struct FrozenLinear;
 

@@ -84,6 +84,42 @@ impl ExpertLibrary {
         self.newest.as_ref()
     }
 
+    /// Appends a frozen expert (loading a checkpoint).
+    pub fn push_frozen(&mut self, e: Expert) -> Result<()> {
+        if self.newest.is_some() {
+            return Err(shape_err("push_frozen", "a trainable expert is already last"));
+        }
+        self.frozen.push(e);
+        Ok(())
+    }
+
+    /// Makes the last frozen expert trainable again (sequential fine-tuning of one LoRA set).
+    pub fn thaw_last(&mut self) -> Result<()> {
+        if self.newest.is_some() {
+            return Ok(());
+        }
+        let e = self.frozen.pop().ok_or_else(|| shape_err("thaw_last", "the library is empty"))?;
+        let bias = match &e.bias {
+            Some(b) => Some(Var::from_tensor(&b.copy()?)?),
+            None => None,
+        };
+        self.newest = Some(TrainableExpert { a: Var::from_tensor(&e.a.copy()?)?, b: Var::from_tensor(&e.b.copy()?)?, bias });
+        Ok(())
+    }
+
+    /// Freezes the newest expert in place (end of a task).
+    pub fn freeze_newest(&mut self) -> Result<()> {
+        if let Some(e) = self.newest.take() {
+            let freeze = |v: &Var| -> Result<Tensor> { Ok(v.as_tensor().copy()?.detach()) };
+            let bias = match &e.bias {
+                Some(b) => Some(freeze(b)?),
+                None => None,
+            };
+            self.frozen.push(Expert { a: freeze(&e.a)?, b: freeze(&e.b)?, bias });
+        }
+        Ok(())
+    }
+
     /// The trainable tensors: the newest expert's A, B (and b), nothing else.
     pub fn trainable_vars(&self) -> Vec<Var> {
         match &self.newest {
@@ -191,6 +227,9 @@ pub struct LoraLinear {
     weight: Tensor,       // (d_out, d_in)
     bias: Option<Tensor>, // (d_out)
     pub library: ExpertLibrary,
+    /// Train the base weight too (pretraining, full fine-tuning): a plain differentiable
+    /// matmul instead of [`frozen_linear`]. The base tensors must then be `Var`s.
+    pub train_base: bool,
 }
 
 impl LoraLinear {
@@ -199,7 +238,7 @@ impl LoraLinear {
         let weight = vb.get((cfg.d_out, cfg.d_in), "weight")?;
         let bias = if with_bias { Some(vb.get(cfg.d_out, "bias")?) } else { None };
         let library = ExpertLibrary::new(cfg, weight.dtype(), weight.device());
-        Ok(LoraLinear { weight, bias, library })
+        Ok(LoraLinear { weight, bias, library, train_base: false })
     }
 
     /// From explicit base tensors: weight (d_out, d_in), bias (d_out).
@@ -207,7 +246,12 @@ impl LoraLinear {
         let (d_out, d_in) = weight.dims2()?;
         let cfg = LoraConfig { bias_experts, ..LoraConfig::new(d_in, d_out, rank) };
         let library = ExpertLibrary::new(cfg, weight.dtype(), weight.device());
-        Ok(LoraLinear { weight, bias, library })
+        Ok(LoraLinear { weight, bias, library, train_base: false })
+    }
+
+    /// The base weight (d_out, d_in) and bias.
+    pub fn base(&self) -> (&Tensor, Option<&Tensor>) {
+        (&self.weight, self.bias.as_ref())
     }
 
     pub fn config(&self) -> &LoraConfig {
@@ -227,9 +271,16 @@ impl LoraLinear {
             return Err(shape_err("lora forward", format!("x has {d_in} features, layer expects {}", cfg.d_in)));
         }
         // Frozen base: backward computes no gradient for W0 or b0 (see `super::frozen`).
-        let mut y = frozen_linear(&x3, &self.weight, self.bias.as_ref())?; // (B, T, d_out)
+        let mut y = if self.train_base {
+            super::frozen::trainable_linear(&x3, &self.weight, self.bias.as_ref())?
+        } else {
+            frozen_linear(&x3, &self.weight, self.bias.as_ref())?
+        }; // (B, T, d_out)
         let experts = self.library.expert_tensors();
         let d = experts.len();
+        if d == 0 {
+            return Ok(if squeeze { y.squeeze(1)? } else { y });
+        }
         let (cb, cd) = c.dims2()?;
         if cb != b || cd != d {
             return Err(shape_err("lora forward", format!("coefficients are ({cb}, {cd}), expected ({b}, {d})")));

@@ -22,19 +22,39 @@
 //! | [`ewc`] | online EWC: Fisher accumulation, consolidation, the quadratic penalty, safetensors state |
 //! | [`schedule`] | learning-rate schedules (cosine, one-cycle) and gradient-norm clipping |
 //!
-//! Not here yet: the policy, the training loop, the optimiser and checkpoints.
+//!
+//! The learner built from them:
+//!
+//! | module | what it is |
+//! |---|---|
+//! | [`policy`] | the base policy (METHOD.md §2): sub-modules, tokens, FiLM, temporal transformer, GMM head; presets `paper` and `cpu` |
+//! | [`encoders`] | the CLIP towers on raw frames and text (pretraining, the simulator); a word-level tokenizer for towers trained from scratch |
+//! | [`data`] | suite manifests, a task's episodes from prepared files and caches, T-step window batches |
+//! | [`train`] | AdamW + schedule + clipping over a set of vars |
+//! | [`checkpoint`] | pretrained and lifelong checkpoint folders (safetensors + JSON) |
+//! | [`pretrain`] | `dmpel-learn pretrain`: multitask full fine-tuning, encoders included |
+//! | [`lifelong`] | `dmpel-learn lifelong`: DMPEL and the baselines, selection, replay, run directories, `--resume` |
+//! | [`runtime`] | the policy acting step by step in the simulator (behind the Python module) |
 
 pub mod attention;
+pub mod checkpoint;
+pub mod data;
+pub mod encoders;
 pub mod ewc;
 pub mod film;
 pub mod frozen;
 pub mod gmm;
+pub mod lifelong;
 pub mod lora;
 pub mod ops;
+pub mod policy;
+pub mod pretrain;
 pub mod replay;
 pub mod rng;
 pub mod router;
+pub mod runtime;
 pub mod schedule;
+pub mod train;
 
 /// Errors of the learner's building blocks.
 #[derive(Debug, thiserror::Error)]

@@ -18,7 +18,7 @@ use super::rng::SplitMix64;
 use super::{shape_err, Result};
 
 /// Sizes of the router (file-facing: saved next to its weights).
-#[derive(Clone, Debug, PartialEq)]
+#[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct RouterConfig {
     pub input: usize,
     pub hidden: usize,
@@ -126,6 +126,18 @@ impl Router {
             }
         }
         Ok(c)
+    }
+
+    /// The release's rebuilt router: last-layer weights 0 and bias logit(1/(2k)), so that
+    /// every coefficient starts at 2·sigmoid(bias) = 1/k.
+    pub fn set_last_bias_for_uniform(&self, k: usize) -> Result<()> {
+        let p = 1.0 / (2.0 * k.max(1) as f64);
+        let b = (p / (1.0 - p)).ln();
+        let w = self.l3.weight.as_tensor();
+        self.l3.weight.set(&w.zeros_like()?)?;
+        let bias = self.l3.bias.as_tensor();
+        self.l3.bias.set(&(bias.ones_like()? * b)?)?;
+        Ok(())
     }
 
     /// Grow every group by one expert: the last layer gains one zero row (and zero bias)

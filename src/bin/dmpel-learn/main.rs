@@ -1,0 +1,295 @@
+//! `dmpel-learn`: pretraining, lifelong learning (DMPEL and baselines) and run reports.
+//!
+//! A thin main over `dmpel::learn`: parse, build the options, run, and map the outcome
+//! to an exit code (0 ok, 1 error, 2 bad arguments). Progress goes to stderr; the last
+//! line of stdout is the path of what was written.
+
+use std::path::{Path, PathBuf};
+use std::process::ExitCode;
+
+use anyhow::Context;
+use clap::{Args, Parser, Subcommand};
+use dmpel::learn::data::Manifest;
+use dmpel::learn::lifelong::{self, EvalConfig, LifelongConfig, Method, RouterGrowth, RunOptions, Selection};
+use dmpel::learn::pretrain::{self, PretrainOptions};
+use dmpel::learn::schedule::Schedule;
+use dmpel::learn::train::OptimConfig;
+
+#[derive(Parser)]
+#[command(name = "dmpel-learn", version, about = "Pretrain and lifelong-train DMPEL policies and baselines")]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// Multitask behaviour cloning with full fine-tuning, encoders included
+    Pretrain(PretrainArgs),
+    /// Learn tasks one at a time from a pretrained policy (DMPEL or a baseline)
+    Lifelong(LifelongArgs),
+    /// Write the report (Markdown + SVG plots) of finished runs
+    Report(ReportArgs),
+}
+
+/// Which tasks: a manifest, or the simulator's demo report plus the prepared folder.
+#[derive(Args)]
+struct DataArgs {
+    /// Suite manifest (JSON, format `dmpel.suite`)
+    #[arg(long, conflicts_with = "demos_report")]
+    manifest: Option<PathBuf>,
+    /// The demo report of `tools/dmpel-sim generate` (`<suite>_report.json`): tasks in its order
+    #[arg(long, requires = "prepared")]
+    demos_report: Option<PathBuf>,
+    /// Folder of the prepared MCAP files (with --demos-report)
+    #[arg(long)]
+    prepared: Option<PathBuf>,
+    /// Folder of the embedding caches (with --demos-report; default: the prepared folder)
+    #[arg(long)]
+    caches: Option<PathBuf>,
+}
+
+impl DataArgs {
+    fn manifest(&self, with_caches: bool) -> anyhow::Result<Manifest> {
+        match (&self.manifest, &self.demos_report, &self.prepared) {
+            (Some(m), _, _) => Ok(Manifest::load(m)?),
+            (None, Some(r), Some(p)) => {
+                let caches = if with_caches { Some(self.caches.as_deref().unwrap_or(p)) } else { None };
+                Ok(Manifest::from_demos_report(r, p, caches)?)
+            }
+            _ => Err(UsageError("give --manifest, or --demos-report with --prepared".into()).into()),
+        }
+    }
+}
+
+#[derive(Args)]
+struct OptimArgs {
+    /// Learning rate (the paper: 1e-4)
+    #[arg(long, default_value_t = 1e-4)]
+    lr: f64,
+    #[arg(long, default_value_t = 0.1)]
+    weight_decay: f64,
+    /// Gradient-norm clip
+    #[arg(long, default_value_t = 100.0)]
+    grad_clip: f64,
+    /// `cosine` (the paper) or `one-cycle` (the release)
+    #[arg(long, default_value = "cosine")]
+    schedule: String,
+    #[arg(long, default_value_t = 32)]
+    batch: usize,
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+}
+
+impl OptimArgs {
+    fn config(&self) -> anyhow::Result<OptimConfig> {
+        let schedule = match self.schedule.as_str() {
+            "cosine" => Schedule::cosine(),
+            "one-cycle" => Schedule::one_cycle(),
+            s => return Err(UsageError(format!("--schedule `{s}`: expected cosine or one-cycle")).into()),
+        };
+        Ok(OptimConfig { lr: self.lr, weight_decay: self.weight_decay, clip: self.grad_clip, schedule, ..Default::default() })
+    }
+}
+
+#[derive(Args)]
+struct PretrainArgs {
+    #[command(flatten)]
+    data: DataArgs,
+    /// Policy sizes: `cpu` (the embedded default) or `paper`
+    #[arg(long, default_value = "cpu")]
+    preset: String,
+    /// Start the encoders from a CLIP folder (HF layout); default: from scratch
+    #[arg(long)]
+    clip_weights: Option<PathBuf>,
+    #[arg(long, default_value_t = 20)]
+    epochs: usize,
+    #[command(flatten)]
+    optim: OptimArgs,
+    /// Output checkpoint folder
+    #[arg(short, long)]
+    out: PathBuf,
+    #[arg(long)]
+    overwrite: bool,
+}
+
+#[derive(Args)]
+struct LifelongArgs {
+    #[command(flatten)]
+    data: DataArgs,
+    #[arg(long, value_enum, default_value = "dmpel")]
+    method: Method,
+    /// The pretrained checkpoint (`dmpel-learn pretrain -o`)
+    #[arg(long)]
+    pretrained: PathBuf,
+    #[arg(long, default_value_t = 10)]
+    epochs: usize,
+    #[command(flatten)]
+    optim: OptimArgs,
+    /// How each task's checkpoint is chosen
+    #[arg(long, value_enum, default_value = "heldout-nll")]
+    selection: Selection,
+    /// Demos per task held out for `--selection heldout-nll`
+    #[arg(long, default_value_t = 1)]
+    heldout: usize,
+    #[arg(long, default_value_t = 2)]
+    eval_every: usize,
+    /// Experts kept per sub-module (k)
+    #[arg(long, default_value_t = 3)]
+    top_k: usize,
+    #[arg(long, value_enum, default_value = "grow")]
+    router_growth: RouterGrowth,
+    #[arg(long, default_value_t = 0.15)]
+    router_dropout: f64,
+    /// Fraction of the last epoch's (r, c) pairs stored for coefficient replay
+    #[arg(long, default_value_t = 0.05)]
+    replay_ratio: f64,
+    #[arg(long, default_value_t = 10)]
+    replay_epochs: usize,
+    /// ER: fraction of each task's windows kept
+    #[arg(long, default_value_t = 0.2)]
+    er_fraction: f64,
+    #[arg(long, default_value_t = 0.9)]
+    ewc_gamma: f64,
+    #[arg(long, default_value_t = 5e4)]
+    ewc_lambda: f64,
+    /// The closed-loop evaluator (`tools/dmpel-sim`); with it, every task is evaluated after training
+    #[arg(long)]
+    sim: Option<PathBuf>,
+    #[arg(long, default_value_t = 2)]
+    sim_workers: usize,
+    #[arg(long, default_value_t = 10)]
+    selection_episodes: usize,
+    #[arg(long, default_value_t = 20)]
+    report_episodes: usize,
+    #[arg(long)]
+    max_steps: Option<usize>,
+    /// Run directory
+    #[arg(short, long)]
+    out: PathBuf,
+    /// Continue a run that stopped (same settings)
+    #[arg(long)]
+    resume: bool,
+    #[arg(long, conflicts_with = "resume")]
+    overwrite: bool,
+    /// Stop after this many tasks (the run can be resumed)
+    #[arg(long)]
+    stop_after: Option<usize>,
+}
+
+#[derive(Args)]
+struct ReportArgs {
+    /// Run directories (each with results.json)
+    #[arg(long, num_args = 1.., required = true)]
+    runs: Vec<PathBuf>,
+    /// Wall time per pipeline stage (JSON object: stage → seconds)
+    #[arg(long)]
+    stages: Option<PathBuf>,
+    #[arg(short, long)]
+    out: PathBuf,
+}
+
+#[derive(Debug, thiserror::Error)]
+#[error("{0}")]
+struct UsageError(String);
+
+fn log(msg: String) {
+    eprintln!("{msg}");
+}
+
+fn pretrain_cmd(a: PretrainArgs) -> anyhow::Result<PathBuf> {
+    let opts = PretrainOptions {
+        manifest: a.data.manifest(false)?,
+        preset: a.preset,
+        clip: a.clip_weights,
+        epochs: a.epochs,
+        batch: a.optim.batch,
+        optim: a.optim.config()?,
+        seed: a.optim.seed,
+        out: a.out,
+        overwrite: a.overwrite,
+        device: candle_core::Device::Cpu,
+    };
+    pretrain::pretrain(&opts, &log)
+}
+
+fn lifelong_cmd(a: LifelongArgs) -> anyhow::Result<PathBuf> {
+    let mut c = LifelongConfig::new(a.method);
+    c.epochs = a.epochs;
+    c.batch = a.optim.batch;
+    c.optim = a.optim.config()?;
+    c.seed = a.optim.seed;
+    c.selection = a.selection;
+    c.heldout = a.heldout;
+    c.eval_every = a.eval_every;
+    c.top_k = a.top_k;
+    c.router_growth = a.router_growth;
+    c.router_dropout = a.router_dropout;
+    c.replay_ratio = a.replay_ratio;
+    c.replay_epochs = a.replay_epochs;
+    c.er_fraction = a.er_fraction;
+    c.ewc_gamma = a.ewc_gamma;
+    c.ewc_lambda = a.ewc_lambda;
+    let manifest = a.data.manifest(true)?;
+    if a.selection == Selection::ClosedLoop && a.sim.is_none() {
+        return Err(UsageError("--selection closed-loop needs --sim (the evaluator, tools/dmpel-sim)".into()).into());
+    }
+    c.eval = match a.sim {
+        Some(p) => Some(EvalConfig {
+            program: std::fs::canonicalize(&p).with_context(|| format!("--sim {}: not found", p.display()))?,
+            suite: manifest.suite.clone(),
+            workers: a.sim_workers,
+            selection_episodes: a.selection_episodes,
+            report_episodes: a.report_episodes,
+            max_steps: a.max_steps,
+        }),
+        None => None,
+    };
+    let opts = RunOptions {
+        manifest,
+        pretrained: a.pretrained,
+        out: a.out,
+        config: c,
+        resume: a.resume,
+        overwrite: a.overwrite,
+        stop_after: a.stop_after,
+    };
+    lifelong::run(&opts, &log)
+}
+
+fn report_cmd(a: ReportArgs) -> anyhow::Result<PathBuf> {
+    let _ = (&a.runs, &a.stages, &a.out);
+    anyhow::bail!("TEMP-MERGE: report not merged yet")
+}
+
+#[cfg(test)]
+mod tests {
+    #[test]
+    fn cli_is_consistent() {
+        use clap::CommandFactory;
+        super::Cli::command().debug_assert();
+    }
+}
+
+fn main() -> ExitCode {
+    let cli = Cli::parse();
+    let out = match cli.command {
+        Command::Pretrain(a) => pretrain_cmd(a),
+        Command::Lifelong(a) => lifelong_cmd(a),
+        Command::Report(a) => report_cmd(a),
+    };
+    match out {
+        Ok(p) => {
+            println!("{}", Path::new(&p).display());
+            ExitCode::SUCCESS
+        }
+        Err(e) => {
+            eprintln!("error: {e:#}");
+            if e.downcast_ref::<UsageError>().is_some() {
+                ExitCode::from(2)
+            } else {
+                ExitCode::FAILURE
+            }
+        }
+    }
+}

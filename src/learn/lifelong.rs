@@ -1,0 +1,953 @@
+//! `dmpel-learn lifelong`: tasks one at a time from a pretrained policy, with DMPEL
+//! (METHOD.md §3–§5) or a baseline (§8), all on the same policy code. They differ only
+//! where the method differs:
+//!
+//! | method | trained per task | coefficients |
+//! |---|---|---|
+//! | `dmpel` | a new expert in every adapted layer + the router; then coefficient replay on the router | router, top-k per sub-module |
+//! | `seqft-full` | every base weight after the caches | – |
+//! | `seqft-frozen` | base weights of state, fusion, temporal, head (vision and text projections frozen) | – |
+//! | `seqft-lora` | one LoRA set shared by all tasks, trained on each in turn | all 1 |
+//! | `er` | as `seqft-full`, each batch joined by 32 stored samples of earlier tasks (a random 20% of each) | – |
+//! | `ewc` | as `seqft-full` plus the online EWC penalty (γ, λ) | – |
+//! | `tail` | a new LoRA set per task on every layer, chosen by the oracle task id | one-hot at the task |
+//! | `multitask` | every base weight, all tasks at once (the upper bound) | – |
+//!
+//! Resumption is per task: a run's `last` names the newest finished task folder; every
+//! random draw of task K comes from generators seeded by (seed, K), so a resumed run
+//! ends where an uninterrupted one does.
+
+use std::collections::HashMap;
+use std::path::{Path, PathBuf};
+use std::process::Command;
+use std::time::Instant;
+
+use anyhow::{bail, Context};
+use candle_core::{DType, Device, Tensor, Var};
+use serde::{Deserialize, Serialize};
+
+use super::checkpoint::{load_lifelong, load_pretrained, read_pretrained_config, save_lifelong, Loaded, PolicyMeta, LIFELONG_FORMAT};
+use super::data::{cache_batch, samples, shuffle, Batch, Manifest, Sample, Source, TaskData};
+use super::ewc::Ewc;
+use super::policy::{Policy, SUBMODULES};
+use super::replay::ReplayBuffer;
+use super::rng::SplitMix64;
+use super::router::{top_k_per_group, Router, RouterConfig};
+use super::train::{OptimConfig, Trainer};
+use crate::embed::cache::check_cache;
+use crate::embed::{locate, Encoder, StoreDType};
+
+/// The lifelong methods. A closed enum: a new method is a compile error wherever it must be handled.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "kebab-case")]
+pub enum Method {
+    Dmpel,
+    SeqftFull,
+    SeqftFrozen,
+    SeqftLora,
+    Er,
+    Ewc,
+    Tail,
+    Multitask,
+}
+
+impl Method {
+    pub fn name(self) -> &'static str {
+        match self {
+            Method::Dmpel => "dmpel",
+            Method::SeqftFull => "seqft-full",
+            Method::SeqftFrozen => "seqft-frozen",
+            Method::SeqftLora => "seqft-lora",
+            Method::Er => "er",
+            Method::Ewc => "ewc",
+            Method::Tail => "tail",
+            Method::Multitask => "multitask",
+        }
+    }
+
+    /// Sub-modules whose base weights train.
+    fn base_groups(self) -> &'static [usize] {
+        match self {
+            Method::SeqftFull | Method::Er | Method::Ewc | Method::Multitask => &[0, 1, 2, 3, 4, 5],
+            Method::SeqftFrozen => &[2, 3, 4, 5],
+            Method::Dmpel | Method::SeqftLora | Method::Tail => &[],
+        }
+    }
+
+    fn uses_experts(self) -> bool {
+        matches!(self, Method::Dmpel | Method::SeqftLora | Method::Tail)
+    }
+}
+
+/// How the checkpoint of each task is chosen.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "kebab-case")]
+pub enum Selection {
+    /// Closed-loop success in the simulator on the selection initial states.
+    ClosedLoop,
+    /// Held-out demonstration NLL (the last `--heldout` demos of each task), lower is better.
+    HeldoutNll,
+    /// The last epoch.
+    Last,
+}
+
+impl Selection {
+    fn name(self) -> &'static str {
+        match self {
+            Selection::ClosedLoop => "closed-loop",
+            Selection::HeldoutNll => "heldout-nll",
+            Selection::Last => "last",
+        }
+    }
+}
+
+/// Router growth at a new task.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "kebab-case")]
+pub enum RouterGrowth {
+    /// The paper: one more output per sub-module in the last layer.
+    Grow,
+    /// The release: a new router per task, last bias so every coefficient starts at 1/k.
+    Rebuild,
+}
+
+/// The closed-loop evaluator: `tools/dmpel-sim eval` (pipelines/RUNS.md).
+#[derive(Clone, Debug, Serialize, Deserialize)]
+pub struct EvalConfig {
+    pub program: PathBuf,
+    pub suite: String,
+    pub workers: usize,
+    pub selection_episodes: usize,
+    pub report_episodes: usize,
+    #[serde(default)]
+    pub max_steps: Option<usize>,
+}
+
+/// Everything a lifelong run is asked to do (stored in `run.json`).
+#[derive(Clone, Debug, Serialize, Deserialize)]
+pub struct LifelongConfig {
+    pub method: Method,
+    pub epochs: usize,
+    pub batch: usize,
+    pub optim: OptimConfig,
+    /// Evaluate every this many epochs (and always at the last).
+    pub eval_every: usize,
+    pub selection: Selection,
+    pub heldout: usize,
+    pub top_k: usize,
+    pub router_growth: RouterGrowth,
+    pub router_dropout: f64,
+    pub replay_ratio: f64,
+    pub replay_epochs: usize,
+    pub er_fraction: f64,
+    pub er_batch: usize,
+    pub ewc_gamma: f64,
+    pub ewc_lambda: f64,
+    pub seed: u64,
+    #[serde(default)]
+    pub eval: Option<EvalConfig>,
+}
+
+impl LifelongConfig {
+    pub fn new(method: Method) -> Self {
+        LifelongConfig {
+            method,
+            epochs: 10,
+            batch: 32,
+            optim: OptimConfig::default(),
+            eval_every: 2,
+            selection: Selection::HeldoutNll,
+            heldout: 1,
+            top_k: 3,
+            router_growth: RouterGrowth::Grow,
+            router_dropout: 0.15,
+            replay_ratio: 0.05,
+            replay_epochs: 10,
+            er_fraction: 0.2,
+            er_batch: 32,
+            ewc_gamma: 0.9,
+            ewc_lambda: 5e4,
+            seed: 0,
+            eval: None,
+        }
+    }
+}
+
+#[derive(Clone, Debug, Serialize, Deserialize)]
+pub struct RunFile {
+    pub format: String,
+    pub method: Method,
+    pub suite: String,
+    pub pretrained: PathBuf,
+    pub tasks: Vec<super::data::TaskSpec>,
+    pub config: LifelongConfig,
+}
+
+pub const RUN_FORMAT: &str = "dmpel.run";
+
+/// Per-task training record (`state.json`).
+#[derive(Clone, Debug, Default, Serialize, Deserialize)]
+pub struct TaskState {
+    pub slot: usize,
+    pub epochs: usize,
+    pub losses: Vec<f64>,
+    pub evaluated_epochs: Vec<usize>,
+    /// Selection score per evaluated epoch: success (closed loop) or held-out NLL.
+    pub scores: Vec<f64>,
+    pub chosen_epoch: usize,
+    pub trainable: usize,
+    pub experts: usize,
+    pub replay_samples: usize,
+    pub replay_bytes: usize,
+    pub er_bytes: usize,
+    pub replay_loss: Vec<f64>,
+    /// Mean coefficient per sub-module and expert on this task's data in the last epoch.
+    pub activation: Vec<Vec<f64>>,
+    pub wall_s: f64,
+}
+
+fn task_dir(run: &Path, slot: usize) -> PathBuf {
+    run.join(format!("task-{slot:02}"))
+}
+
+/// Router input of a batch and the coefficients for `method`.
+fn coefficients(
+    method: Method,
+    router: Option<&Router>,
+    batch: &Batch,
+    d: usize,
+    dropout: Option<(&mut SplitMix64, f64)>,
+) -> anyhow::Result<(Option<Tensor>, Option<Tensor>)> {
+    let b = batch.slots.len();
+    let dev = batch.mask.device();
+    match method {
+        Method::Dmpel => {
+            let router = router.context("DMPEL needs a router")?;
+            let clean = router.forward(&batch.router_input, None)?; // (B, M·D), top-k
+            let train = match dropout {
+                Some((rng, p)) if p > 0.0 => {
+                    let keep: Vec<f32> = (0..clean.elem_count())
+                        .map(|_| if rng.uniform() < p { 0.0 } else { (1.0 / (1.0 - p)) as f32 })
+                        .collect();
+                    (&clean * Tensor::from_vec(keep, clean.shape(), dev)?)?
+                }
+                _ => clean.clone(),
+            };
+            Ok((Some(train), Some(clean)))
+        }
+        Method::SeqftLora => Ok((Some(Tensor::ones((b, SUBMODULES.len() * d), DType::F32, dev)?), None)),
+        Method::Tail => {
+            let mut v = vec![0f32; b * SUBMODULES.len() * d];
+            for (i, &slot) in batch.slots.iter().enumerate() {
+                if slot >= d {
+                    bail!("TAIL: task slot {slot} has no expert (the library has {d})");
+                }
+                for g in 0..SUBMODULES.len() {
+                    v[i * SUBMODULES.len() * d + g * d + slot] = 1.0;
+                }
+            }
+            Ok((Some(Tensor::from_vec(v, (b, SUBMODULES.len() * d), dev)?), None))
+        }
+        _ => Ok((None, None)),
+    }
+}
+
+/// Coefficients for inference (the runtime): the same rules without dropout.
+pub fn inference_coefficients(
+    meta: &PolicyMeta,
+    router: Option<&Router>,
+    r: &Tensor,
+    slot: usize,
+    top_k: Option<usize>,
+) -> anyhow::Result<Option<Tensor>> {
+    let d = meta.experts;
+    if d == 0 {
+        return Ok(None);
+    }
+    let m = SUBMODULES.len();
+    if meta.oracle {
+        if slot >= d {
+            bail!("task slot {slot} has no expert (the library has {d})");
+        }
+        let mut v = vec![0f32; m * d];
+        for g in 0..m {
+            v[g * d + slot] = 1.0;
+        }
+        return Ok(Some(Tensor::from_vec(v, (1, m * d), r.device())?));
+    }
+    if meta.fixed_coefficients {
+        return Ok(Some(Tensor::ones((1, m * d), DType::F32, r.device())?));
+    }
+    let router = router.context("checkpoint has routed experts but no router")?;
+    let k = top_k.unwrap_or(router.config().top_k);
+    let s = router.scores(r)?;
+    Ok(Some(top_k_per_group(&s, m, k)?))
+}
+
+/// Closed-loop success of a checkpoint on tasks (ids, slots) of a split; also the
+/// coefficient trajectory when asked.
+fn closed_loop(
+    eval: &EvalConfig,
+    ckpt: &Path,
+    tasks: &[(usize, usize)],
+    split: &str,
+    episodes: usize,
+    seed: u64,
+    record: bool,
+    log: &dyn Fn(String),
+) -> anyhow::Result<(Vec<f64>, serde_json::Value)> {
+    let out = ckpt.join(format!("eval-{split}.json"));
+    let ids: Vec<String> = tasks.iter().map(|t| t.0.to_string()).collect();
+    let slots: Vec<String> = tasks.iter().map(|t| t.1.to_string()).collect();
+    let mut cmd = Command::new(&eval.program);
+    cmd.arg("eval")
+        .arg("--policy")
+        .arg(ckpt)
+        .args(["--suite", &eval.suite, "--tasks", &ids.join(","), "--slots", &slots.join(",")])
+        .args(["--split", split, "--episodes", &episodes.to_string(), "--workers", &eval.workers.to_string()])
+        .args(["--seed", &seed.to_string()])
+        .arg("--out")
+        .arg(&out);
+    if let Some(m) = eval.max_steps {
+        cmd.args(["--max-steps", &m.to_string()]);
+    }
+    if record {
+        cmd.arg("--record-coefficients");
+    }
+    let t0 = Instant::now();
+    let status = cmd.status().with_context(|| format!("cannot run the evaluator {}", eval.program.display()))?;
+    if !status.success() {
+        bail!("the evaluator {} failed ({status}) on {}", eval.program.display(), ckpt.display());
+    }
+    let text = std::fs::read_to_string(&out).with_context(|| format!("{}: cannot read", out.display()))?;
+    let v: serde_json::Value = serde_json::from_str(&text).with_context(|| format!("{}: not JSON", out.display()))?;
+    let rates = v["tasks"]
+        .as_array()
+        .with_context(|| format!("{}: no `tasks` list", out.display()))?
+        .iter()
+        .map(|t| t["success_rate"].as_f64().with_context(|| format!("{}: a task lacks `success_rate`", out.display())))
+        .collect::<anyhow::Result<Vec<_>>>()?;
+    if rates.len() != tasks.len() {
+        bail!("{}: {} tasks evaluated, {} asked", out.display(), rates.len(), tasks.len());
+    }
+    log(format!("  eval {split} on tasks {:?}: {:?} ({:.0}s)", ids, rates, t0.elapsed().as_secs_f64()));
+    Ok((rates, v))
+}
+
+/// The run's encoders and the checked caches of every task.
+fn check_caches(
+    pretrained: &Path,
+    manifest: &Manifest,
+) -> anyhow::Result<(String, crate::embed::preprocess::ImageSize, String)> {
+    let files = locate(Some(pretrained))?;
+    let enc = Encoder::load(&files, &Device::Cpu)?;
+    let pc = read_pretrained_config(pretrained)?;
+    let mut store = "f16".to_string();
+    for t in &manifest.tasks {
+        let cache = t.cache.as_ref().with_context(|| format!("task {}: no embedding cache", t.name))?;
+        let f = crate::embed::cache::CacheFile::open(cache)?;
+        let dtype = match f.record().get("dtype").map(String::as_str) {
+            Some("f32") => StoreDType::F32,
+            _ => StoreDType::F16,
+        };
+        store = dtype.name().to_string();
+        let tap = f.record().get("tap_block").and_then(|b| b.parse().ok());
+        let id = enc.identity(pc.image_size, tap, dtype);
+        check_cache(&t.prepared, cache, &id)
+            .with_context(|| format!("the cache of task `{}` was not computed from this pretrained policy", t.name))?;
+    }
+    Ok((enc.weights_sha256, pc.image_size, store))
+}
+
+/// Options of one `lifelong` invocation.
+pub struct RunOptions {
+    pub manifest: Manifest,
+    pub pretrained: PathBuf,
+    pub out: PathBuf,
+    pub config: LifelongConfig,
+    pub resume: bool,
+    pub overwrite: bool,
+    /// Stop after this many tasks (tests of `--resume`).
+    pub stop_after: Option<usize>,
+}
+
+struct Ctx<'a> {
+    cfg: &'a LifelongConfig,
+    run: &'a Path,
+    log: &'a dyn Fn(String),
+    dev: Device,
+}
+
+/// Runs (or resumes) a lifelong run; returns the path of `results.json`.
+pub fn run(opts: &RunOptions, log: &dyn Fn(String)) -> anyhow::Result<PathBuf> {
+    let cfg = &opts.config;
+    let run = &opts.out;
+    let pretrained = std::fs::canonicalize(&opts.pretrained)
+        .with_context(|| format!("{}: no pretrained checkpoint there", opts.pretrained.display()))?;
+    let runfile = RunFile {
+        format: RUN_FORMAT.into(),
+        method: cfg.method,
+        suite: opts.manifest.suite.clone(),
+        pretrained: pretrained.clone(),
+        tasks: opts.manifest.tasks.clone(),
+        config: cfg.clone(),
+    };
+    let mut start = 0;
+    if run.exists() {
+        if opts.resume {
+            let text = std::fs::read_to_string(run.join("run.json"))
+                .with_context(|| format!("{}: not a run directory (no run.json)", run.display()))?;
+            let old: RunFile = serde_json::from_str(&text)?;
+            if serde_json::to_value(&old)? != serde_json::to_value(&runfile)? {
+                bail!("{}: was started with other settings (run.json differs); use another --out", run.display());
+            }
+            if let Ok(last) = std::fs::read_to_string(run.join("last")) {
+                let last = last.trim();
+                start = last.strip_prefix("task-").and_then(|n| n.parse::<usize>().ok()).map(|n| n + 1).unwrap_or(0);
+                log(format!("resuming {} after {last}", run.display()));
+            }
+        } else if opts.overwrite {
+            std::fs::remove_dir_all(run).with_context(|| format!("{}: cannot remove", run.display()))?;
+        } else {
+            bail!("{}: already exists (pass --resume to continue it or --overwrite to start over)", run.display());
+        }
+    }
+    std::fs::create_dir_all(run)?;
+    write_atomic(&run.join("run.json"), &serde_json::to_string_pretty(&runfile)?)?;
+    let (encoder_sha, image_size, cache_dtype) = check_caches(&pretrained, &opts.manifest)?;
+    let ctx = Ctx { cfg, run, log, dev: Device::Cpu };
+    let (pc, base) = load_pretrained(&pretrained, &ctx.dev)?;
+    let pcfg = pc.policy.clone();
+    let t_load = Instant::now();
+    let tasks = opts
+        .manifest
+        .tasks
+        .iter()
+        .map(|t| TaskData::load(t, &pcfg, Source::Cache).map_err(anyhow::Error::from))
+        .collect::<anyhow::Result<Vec<_>>>()?;
+    log(format!("loaded {} tasks from caches in {:.1}s", tasks.len(), t_load.elapsed().as_secs_f64()));
+    let mut meta = PolicyMeta {
+        format: LIFELONG_FORMAT.into(),
+        method: cfg.method.name().into(),
+        policy: pcfg.clone(),
+        experts: 0,
+        router: None,
+        oracle: cfg.method == Method::Tail,
+        fixed_coefficients: cfg.method == Method::SeqftLora,
+        encoder: pretrained.clone(),
+        encoder_sha256: encoder_sha,
+        image_size,
+        image_convention: tasks[0].convention.clone(),
+        cache_dtype,
+        slot: 0,
+        instructions: Vec::new(),
+    };
+    if cfg.method == Method::Multitask {
+        if start == 0 {
+            multitask(&ctx, &tasks, base, &mut meta)?;
+        }
+        return write_results(&ctx, &tasks, &opts.manifest);
+    }
+    let mut state = if start == 0 {
+        base
+    } else {
+        let (m, l) = load_lifelong(&task_dir(run, start - 1), &ctx.dev)?;
+        meta = m;
+        l
+    };
+    let mut ewc = Ewc::new(cfg.ewc_gamma, cfg.ewc_lambda);
+    if start > 0 && cfg.method == Method::Ewc {
+        ewc = Ewc::load(task_dir(run, start - 1).join("ewc.safetensors"), cfg.ewc_gamma, cfg.ewc_lambda, &ctx.dev)?;
+    }
+    let end = opts.stop_after.map(|s| s.min(tasks.len())).unwrap_or(tasks.len());
+    for slot in start..end {
+        state = learn_task(&ctx, &tasks, slot, state, &mut meta, &mut ewc)?;
+        write_atomic(&run.join("last"), &format!("task-{slot:02}\n"))?;
+        write_results(&ctx, &tasks, &opts.manifest)?;
+    }
+    Ok(run.join("results.json"))
+}
+
+fn write_atomic(path: &Path, text: &str) -> anyhow::Result<()> {
+    let tmp = path.with_extension("tmp");
+    std::fs::write(&tmp, text).with_context(|| format!("{}: cannot write", tmp.display()))?;
+    std::fs::rename(&tmp, path).with_context(|| format!("{}: cannot rename", path.display()))?;
+    Ok(())
+}
+
+/// Samples of the training and held-out demos of a task.
+fn split_samples(cfg: &LifelongConfig, slot: usize, t: &TaskData) -> (Vec<Sample>, Vec<Sample>) {
+    let n = t.episodes.len();
+    let hold = if cfg.selection == Selection::HeldoutNll { cfg.heldout.min(n.saturating_sub(1)) } else { 0 };
+    let train: Vec<usize> = (0..n - hold).collect();
+    let held: Vec<usize> = (n - hold..n).collect();
+    (samples(slot, t, Some(&train)), samples(slot, t, Some(&held)))
+}
+
+fn heldout_nll(
+    policy: &Policy,
+    method: Method,
+    router: Option<&Router>,
+    tasks: &[&TaskData],
+    slots: &[usize],
+    held: &[Sample],
+    dev: &Device,
+) -> anyhow::Result<f64> {
+    let (mut sum, mut n) = (0.0, 0.0);
+    for chunk in held.chunks(64) {
+        let b = cache_batch(tasks, chunk, slots, &policy.cfg, dev)?;
+        let (c, _) = coefficients(method, router, &b, policy.experts(), None)?;
+        let out = policy.forward(&b.inputs, c.as_ref(), None)?;
+        let (s, k) = out.nll_sum(&b.actions, &b.mask)?;
+        sum += s;
+        n += k;
+    }
+    Ok(sum / n.max(1.0))
+}
+
+/// Learns task `slot`; returns the state after it (chosen checkpoint, after replay).
+fn learn_task(
+    ctx: &Ctx,
+    all: &[TaskData],
+    slot: usize,
+    mut st: Loaded,
+    meta: &mut PolicyMeta,
+    ewc: &mut Ewc,
+) -> anyhow::Result<Loaded> {
+    let (cfg, log, dev) = (ctx.cfg, ctx.log, &ctx.dev);
+    let t0 = Instant::now();
+    let method = cfg.method;
+    let seed = cfg.seed ^ ((slot as u64 + 1) * 0x9E37_79B9_7F4A_7C15);
+    let task = &all[slot];
+    log(format!("== task {slot} ({}): {}", task.spec.task_id, task.instruction));
+    // 1. experts and router
+    st.policy.set_base_trainable(method.base_groups());
+    match method {
+        Method::Dmpel | Method::Tail => st.policy.add_experts(seed)?,
+        Method::SeqftLora => {
+            if st.policy.experts() == 0 {
+                st.policy.add_experts(seed)?;
+            } else {
+                for (_, l) in st.policy.lora_layers_mut() {
+                    l.library.thaw_last()?;
+                }
+            }
+        }
+        _ => {}
+    }
+    let d = st.policy.experts();
+    if method == Method::Dmpel {
+        let input = st.policy.cfg.router_input();
+        let router = match (st.router.take(), cfg.router_growth) {
+            (Some(mut r), RouterGrowth::Grow) => {
+                r.grow()?;
+                r
+            }
+            _ => {
+                let mut rc = RouterConfig::new(input, SUBMODULES.len(), d);
+                rc.top_k = cfg.top_k;
+                rc.dropout = cfg.router_dropout;
+                let r = Router::new(rc, seed ^ 0x524f_5554, DType::F32, dev)?;
+                if cfg.router_growth == RouterGrowth::Rebuild {
+                    r.set_last_bias_for_uniform(cfg.top_k)?;
+                }
+                r
+            }
+        };
+        st.router = Some(router);
+    }
+    // 2. data: this task (training/held-out), ER's memory of earlier tasks
+    let refs: Vec<&TaskData> = all.iter().collect();
+    let slots: Vec<usize> = (0..all.len()).collect();
+    let (mut train, held) = split_samples(cfg, slot, task);
+    let mut memory: Vec<Sample> = Vec::new();
+    if method == Method::Er {
+        for (k, t) in all.iter().enumerate().take(slot) {
+            let (mut s, _) = split_samples(cfg, k, t);
+            let mut rng = SplitMix64::new(cfg.seed ^ ((k as u64 + 1) * 0xE5E5_0001));
+            shuffle(&mut s, &mut rng);
+            s.truncate(((s.len() as f64) * cfg.er_fraction).round() as usize);
+            memory.extend(s);
+        }
+    }
+    // 3. trainable vars
+    let mut vars: Vec<Var> = Vec::new();
+    let base_names: Vec<(String, Var)> = {
+        let data = st.varmap.data().lock().map_err(|_| anyhow::anyhow!("lock"))?;
+        let mut v: Vec<(String, Var)> = data.iter().map(|(k, v)| (k.clone(), v.clone())).collect();
+        v.sort_by(|a, b| a.0.cmp(&b.0));
+        v
+    };
+    let groups = method.base_groups();
+    let trained_base: Vec<(String, Var)> = base_names
+        .iter()
+        .filter(|(n, _)| {
+            let g = n.split('.').next().unwrap_or("");
+            let gi = match g {
+                "vision" => 0,
+                "text" => 1,
+                "state" => 2,
+                "fusion" => 3,
+                "temporal" => 4,
+                "head" => 5,
+                _ => usize::MAX,
+            };
+            groups.contains(&gi)
+        })
+        .cloned()
+        .collect();
+    vars.extend(trained_base.iter().map(|(_, v)| v.clone()));
+    vars.extend(st.policy.expert_vars());
+    if let Some(r) = &st.router {
+        vars.extend(r.named_vars().into_iter().map(|(_, v)| v));
+    }
+    let trainable: usize = vars.iter().map(|v| v.elem_count()).sum();
+    let per_epoch = train.len().div_ceil(cfg.batch);
+    let mut trainer = Trainer::new(vars, cfg.optim.clone(), per_epoch * cfg.epochs)?;
+    let mut rng = SplitMix64::new(seed ^ 0x0053_4855);
+    let mut drop_rng = SplitMix64::new(seed ^ 0x0044_524f);
+    let mut mem_rng = SplitMix64::new(seed ^ 0x004d_454d);
+    let mut replay_rng = SplitMix64::new(seed ^ 0x0052_4550);
+    let mut new_replay = ReplayBuffer::new(SUBMODULES.len(), st.policy.cfg.router_input());
+    let mut c_total = vec![0f64; SUBMODULES.len() * d.max(1)];
+    let mut c_count = 0usize;
+    let tmp = ctx.run.join(format!(".task-{slot:02}.epochs"));
+    let _ = std::fs::remove_dir_all(&tmp);
+    let mut ts = TaskState { slot, epochs: cfg.epochs, trainable, experts: d, ..Default::default() };
+    let mut best: Option<(f64, usize)> = None; // (score, epoch); higher is better
+    let sel_eval = cfg.eval.clone().filter(|_| cfg.selection == Selection::ClosedLoop);
+    let mut selection_log = Vec::new();
+    log(format!("  trainable parameters: {trainable}; experts per layer: {d}; {} windows, {per_epoch} batches/epoch", train.len()));
+    for epoch in 1..=cfg.epochs {
+        let te = Instant::now();
+        shuffle(&mut train, &mut rng);
+        let last = epoch == cfg.epochs;
+        let mut sum = 0.0;
+        for chunk in train.chunks(cfg.batch) {
+            let mut picks = chunk.to_vec();
+            if !memory.is_empty() {
+                for _ in 0..cfg.er_batch {
+                    picks.push(memory[(mem_rng.next_u64() % memory.len() as u64) as usize]);
+                }
+            }
+            let b = cache_batch(&refs, &picks, &slots, &st.policy.cfg, dev)?;
+            let (c, clean) = coefficients(method, st.router.as_ref(), &b, d, Some((&mut drop_rng, cfg.router_dropout)))?;
+            let out = st.policy.forward(&b.inputs, c.as_ref(), Some(&mut drop_rng))?;
+            let mut loss = out.nll(&b.actions, &b.mask)?;
+            sum += loss.to_scalar::<f32>()? as f64;
+            if method == Method::Ewc && ewc.is_active() {
+                loss = (loss + ewc.penalty(&trained_base)?)?;
+            }
+            if last {
+                if let Some(clean) = &clean {
+                    let r: Vec<Vec<f32>> = b.router_input.to_vec2()?;
+                    let cv: Vec<Vec<f32>> = clean.to_vec2()?;
+                    for (ri, ci) in r.iter().zip(&cv) {
+                        for (acc, x) in c_total.iter_mut().zip(ci) {
+                            *acc += *x as f64;
+                        }
+                        c_count += 1;
+                        if replay_rng.uniform() < cfg.replay_ratio {
+                            new_replay.push(slot as u32, ri, ci, d)?;
+                        }
+                    }
+                }
+            }
+            if method == Method::Ewc && last {
+                let grads = out.nll(&b.actions, &b.mask)?.backward()?;
+                ewc.accumulate(&grads, &trained_base)?;
+            }
+            trainer.step(&loss)?;
+        }
+        let mean = sum / per_epoch.max(1) as f64;
+        ts.losses.push(mean);
+        log(format!("  epoch {epoch}/{} loss {mean:.4} ({:.1}s)", cfg.epochs, te.elapsed().as_secs_f64()));
+        if epoch % cfg.eval_every.max(1) == 0 || last {
+            let score = match cfg.selection {
+                Selection::ClosedLoop => {
+                    let eval = sel_eval.as_ref().context("--selection closed-loop needs the evaluator (--sim)")?;
+                    let dir = tmp.join(format!("epoch-{epoch:02}"));
+                    let mut m = meta.clone();
+                    m.experts = d;
+                    m.router = st.router.as_ref().map(|r| r.config().clone());
+                    m.slot = slot;
+                    m.instructions = all[..=slot].iter().map(|t| t.instruction.clone()).collect();
+                    save_lifelong(&dir, &m, &st)?;
+                    let (rates, v) = closed_loop(
+                        eval,
+                        &dir,
+                        &[(task.spec.task_id, slot)],
+                        "selection",
+                        eval.selection_episodes,
+                        cfg.seed,
+                        false,
+                        log,
+                    )?;
+                    selection_log.push(serde_json::json!({"epoch": epoch, "result": v}));
+                    rates[0]
+                }
+                Selection::HeldoutNll => {
+                    let nll = heldout_nll(&st.policy, method, st.router.as_ref(), &refs, &slots, &held, dev)?;
+                    log(format!("  held-out NLL {nll:.4}"));
+                    let dir = tmp.join(format!("epoch-{epoch:02}"));
+                    let mut m = meta.clone();
+                    m.experts = d;
+                    m.router = st.router.as_ref().map(|r| r.config().clone());
+                    save_lifelong(&dir, &m, &st)?;
+                    nll
+                }
+                Selection::Last => 0.0,
+            };
+            ts.evaluated_epochs.push(epoch);
+            ts.scores.push(score);
+            let better = match cfg.selection {
+                Selection::ClosedLoop => best.is_none_or(|(s, _)| score > s),
+                Selection::HeldoutNll => best.is_none_or(|(s, _)| -score > s),
+                Selection::Last => true,
+            };
+            if better {
+                best = Some((if cfg.selection == Selection::HeldoutNll { -score } else { score }, epoch));
+            }
+        }
+    }
+    // 4. keep the earliest best epoch
+    let chosen = best.map(|b| b.1).unwrap_or(cfg.epochs);
+    ts.chosen_epoch = chosen;
+    meta.experts = d;
+    meta.slot = slot;
+    meta.instructions = all[..=slot].iter().map(|t| t.instruction.clone()).collect();
+    if chosen != cfg.epochs && cfg.selection != Selection::Last {
+        let (_, l) = load_lifelong(&tmp.join(format!("epoch-{chosen:02}")), dev)?;
+        st = l;
+        st.policy.set_base_trainable(method.base_groups());
+        log(format!("  chose epoch {chosen}"));
+    }
+    // freeze this task's expert (SeqFT-LoRA's is thawed again at the next task)
+    for (_, l) in st.policy.lora_layers_mut() {
+        l.library.freeze_newest()?;
+    }
+    // 5. coefficient replay (DMPEL)
+    ts.activation = (0..SUBMODULES.len())
+        .map(|g| (0..d).map(|j| c_total.get(g * d + j).copied().unwrap_or(0.0) / c_count.max(1) as f64).collect())
+        .collect();
+    let dir = task_dir(ctx.run, slot);
+    let mut replay_bytes = 0;
+    if method == Method::Dmpel {
+        let mut buffer = ReplayBuffer::new(SUBMODULES.len(), st.policy.cfg.router_input());
+        for k in 0..slot {
+            buffer.extend(ReplayBuffer::read(task_dir(ctx.run, k).join("replay.mcap"))?)?;
+        }
+        ts.replay_samples = new_replay.len();
+        buffer.extend(new_replay.clone())?;
+        replay_bytes = buffer.payload_bytes();
+        let router = st.router.as_mut().context("router")?;
+        ts.replay_loss = coefficient_replay(router, &buffer, d, cfg, seed, dev)?;
+        log(format!(
+            "  coefficient replay: {} samples ({} bytes), loss {:.5} -> {:.5}",
+            buffer.len(),
+            replay_bytes,
+            ts.replay_loss.first().copied().unwrap_or(0.0),
+            ts.replay_loss.last().copied().unwrap_or(0.0)
+        ));
+    }
+    if method == Method::Ewc {
+        ewc.consolidate(&trained_base, per_epoch)?;
+    }
+    ts.replay_bytes = replay_bytes;
+    // what ER keeps: a fifth of every task's windows' raw steps (two 128² frames + low-dim)
+    let (h, w) = task.frame;
+    let step_bytes = st.policy.cfg.cameras.len() * h * w * 3 + 4 * (7 + 2 + 7);
+    ts.er_bytes = all[..=slot].iter().map(|t| (t.steps() as f64 * cfg.er_fraction) as usize * step_bytes).sum();
+    // 6. save the task folder
+    meta.router = st.router.as_ref().map(|r| r.config().clone());
+    let tmpdir = dir.with_extension("tmp");
+    let _ = std::fs::remove_dir_all(&tmpdir);
+    save_lifelong(&tmpdir, meta, &st)?;
+    if method == Method::Dmpel {
+        new_replay.write(tmpdir.join("replay.mcap"))?;
+    }
+    if method == Method::Ewc {
+        ewc.save(tmpdir.join("ewc.safetensors"))?;
+    }
+    if !selection_log.is_empty() {
+        write_atomic(&tmpdir.join("eval-selection.json"), &serde_json::to_string_pretty(&selection_log)?)?;
+    }
+    ts.wall_s = t0.elapsed().as_secs_f64();
+    // 7. after the task: every task so far on the report set
+    if let Some(eval) = &cfg.eval {
+        let seen: Vec<(usize, usize)> = all[..=slot].iter().enumerate().map(|(k, t)| (t.spec.task_id, k)).collect();
+        let (_, v) = closed_loop(eval, &tmpdir, &seen, "report", eval.report_episodes, cfg.seed, method == Method::Dmpel, log)?;
+        let _ = v;
+    }
+    write_atomic(&tmpdir.join("state.json"), &serde_json::to_string_pretty(&ts)?)?;
+    if dir.exists() {
+        std::fs::remove_dir_all(&dir)?;
+    }
+    std::fs::rename(&tmpdir, &dir)?;
+    let _ = std::fs::remove_dir_all(&tmp);
+    log(format!(
+        "  task {slot} done: trainable {trainable}, experts per sub-module {d}, replay {replay_bytes} bytes, {:.1}s",
+        ts.wall_s
+    ));
+    Ok(st)
+}
+
+/// Coefficient replay: `epochs` passes over the buffer, ½‖R(r) − c_old‖² (summed over
+/// coefficients, mean over the batch), router only. Returns the mean loss per epoch.
+fn coefficient_replay(
+    router: &mut Router,
+    buffer: &ReplayBuffer,
+    d: usize,
+    cfg: &LifelongConfig,
+    seed: u64,
+    dev: &Device,
+) -> anyhow::Result<Vec<f64>> {
+    if buffer.is_empty() || cfg.replay_epochs == 0 {
+        return Ok(Vec::new());
+    }
+    let vars: Vec<Var> = router.named_vars().into_iter().map(|(_, v)| v).collect();
+    let per_epoch = buffer.len().div_ceil(cfg.batch);
+    let mut trainer = Trainer::new(vars, cfg.optim.clone(), per_epoch * cfg.replay_epochs)?;
+    let mut order: Vec<usize> = (0..buffer.len()).collect();
+    let mut rng = SplitMix64::new(seed ^ 0x0043_5250);
+    let mut losses = Vec::new();
+    for _ in 0..cfg.replay_epochs {
+        shuffle(&mut order, &mut rng);
+        let mut sum = 0.0;
+        for chunk in order.chunks(cfg.batch) {
+            let (r, c) = buffer.batch(chunk, d, dev)?;
+            let pred = router.forward(&r, None)?;
+            let loss = ((pred - c)?.sqr()?.sum(1)?.mean_all()? * 0.5)?;
+            sum += loss.to_scalar::<f32>()? as f64;
+            trainer.step(&loss)?;
+        }
+        losses.push(sum / per_epoch as f64);
+    }
+    Ok(losses)
+}
+
+/// Multitask: all tasks at once, full fine-tuning, the last epoch kept (evaluating every
+/// task at every 2nd epoch would cost κ times the simulator time of a lifelong method).
+fn multitask(ctx: &Ctx, all: &[TaskData], mut st: Loaded, meta: &mut PolicyMeta) -> anyhow::Result<()> {
+    let (cfg, log, dev) = (ctx.cfg, ctx.log, &ctx.dev);
+    let t0 = Instant::now();
+    st.policy.set_base_trainable(Method::Multitask.base_groups());
+    let refs: Vec<&TaskData> = all.iter().collect();
+    let slots: Vec<usize> = (0..all.len()).collect();
+    let mut train: Vec<Sample> = all.iter().enumerate().flat_map(|(k, t)| split_samples(cfg, k, t).0).collect();
+    let vars = st.varmap.all_vars();
+    let trainable: usize = vars.iter().map(|v| v.elem_count()).sum();
+    let per_epoch = train.len().div_ceil(cfg.batch);
+    let mut trainer = Trainer::new(vars, cfg.optim.clone(), per_epoch * cfg.epochs)?;
+    let mut rng = SplitMix64::new(cfg.seed ^ 0x4d54);
+    let mut drop_rng = SplitMix64::new(cfg.seed ^ 0x4d55);
+    let mut ts = TaskState { slot: all.len() - 1, epochs: cfg.epochs, trainable, ..Default::default() };
+    log(format!("== multitask: {} tasks, {} windows, trainable {trainable}", all.len(), train.len()));
+    for epoch in 1..=cfg.epochs {
+        shuffle(&mut train, &mut rng);
+        let mut sum = 0.0;
+        for chunk in train.chunks(cfg.batch) {
+            let b = cache_batch(&refs, chunk, &slots, &st.policy.cfg, dev)?;
+            let out = st.policy.forward(&b.inputs, None, Some(&mut drop_rng))?;
+            let loss = out.nll(&b.actions, &b.mask)?;
+            sum += loss.to_scalar::<f32>()? as f64;
+            trainer.step(&loss)?;
+        }
+        ts.losses.push(sum / per_epoch as f64);
+        log(format!("  epoch {epoch}/{} loss {:.4}", cfg.epochs, sum / per_epoch as f64));
+    }
+    ts.chosen_epoch = cfg.epochs;
+    meta.slot = all.len() - 1;
+    meta.instructions = all.iter().map(|t| t.instruction.clone()).collect();
+    let dir = task_dir(ctx.run, all.len() - 1);
+    let tmpdir = dir.with_extension("tmp");
+    let _ = std::fs::remove_dir_all(&tmpdir);
+    save_lifelong(&tmpdir, meta, &st)?;
+    ts.wall_s = t0.elapsed().as_secs_f64();
+    if let Some(eval) = &cfg.eval {
+        let seen: Vec<(usize, usize)> = all.iter().enumerate().map(|(k, t)| (t.spec.task_id, k)).collect();
+        closed_loop(eval, &tmpdir, &seen, "report", eval.report_episodes, cfg.seed, false, log)?;
+    }
+    write_atomic(&tmpdir.join("state.json"), &serde_json::to_string_pretty(&ts)?)?;
+    if dir.exists() {
+        std::fs::remove_dir_all(&dir)?;
+    }
+    std::fs::rename(&tmpdir, &dir)?;
+    write_atomic(&ctx.run.join("last"), &format!("task-{:02}\n", all.len() - 1))?;
+    Ok(())
+}
+
+/// Gathers every finished task's records into `results.json` (pipelines/RUNS.md).
+fn write_results(ctx: &Ctx, all: &[TaskData], manifest: &Manifest) -> anyhow::Result<PathBuf> {
+    let cfg = ctx.cfg;
+    let mut states: Vec<TaskState> = Vec::new();
+    let mut reports: Vec<Option<serde_json::Value>> = Vec::new();
+    let mut selections: Vec<Option<serde_json::Value>> = Vec::new();
+    for k in 0..all.len() {
+        let dir = task_dir(ctx.run, k);
+        let Ok(text) = std::fs::read_to_string(dir.join("state.json")) else { continue };
+        states.push(serde_json::from_str(&text)?);
+        reports.push(std::fs::read_to_string(dir.join("eval-report.json")).ok().and_then(|t| serde_json::from_str(&t).ok()));
+        selections.push(
+            std::fs::read_to_string(dir.join("eval-selection.json")).ok().and_then(|t| serde_json::from_str(&t).ok()),
+        );
+    }
+    let rate = |v: &serde_json::Value| -> Vec<f64> {
+        v["tasks"].as_array().map(|a| a.iter().filter_map(|t| t["success_rate"].as_f64()).collect()).unwrap_or_default()
+    };
+    let matrix: Vec<Vec<f64>> = reports.iter().flatten().map(rate).collect();
+    let n_done = states.len();
+    let names: Vec<&str> = manifest.tasks.iter().map(|t| t.name.as_str()).collect();
+    let ids: Vec<usize> = manifest.tasks.iter().map(|t| t.task_id).collect();
+    let mut res = serde_json::json!({
+        "format": "dmpel.results",
+        "method": cfg.method.name(),
+        "suite": manifest.suite,
+        "tasks": if cfg.method == Method::Multitask { names.clone() } else { names[..n_done].to_vec() },
+        "task_ids": if cfg.method == Method::Multitask { ids.clone() } else { ids[..n_done].to_vec() },
+        "params": {"trainable": states.iter().map(|s| s.trainable).collect::<Vec<_>>()},
+        "wall_s": states.iter().map(|s| (format!("task-{:02}", s.slot), s.wall_s)).collect::<HashMap<_, _>>(),
+        "losses": states.iter().map(|s| s.losses.clone()).collect::<Vec<_>>(),
+    });
+    if cfg.method != Method::Multitask {
+        let chosen: Vec<usize> = states
+            .iter()
+            .map(|s| s.evaluated_epochs.iter().position(|&e| e == s.chosen_epoch).unwrap_or(0))
+            .collect();
+        let epochs = states.first().map(|s| s.evaluated_epochs.clone()).unwrap_or_default();
+        let mut sel = serde_json::json!({"source": cfg.selection.name(), "epochs": epochs, "chosen": chosen});
+        match cfg.selection {
+            Selection::ClosedLoop => {
+                sel["success"] = states.iter().map(|s| s.scores.clone()).collect::<Vec<_>>().into();
+                sel["episodes"] = cfg.eval.as_ref().map(|e| e.selection_episodes).unwrap_or(0).into();
+            }
+            Selection::HeldoutNll => sel["nll"] = states.iter().map(|s| s.scores.clone()).collect::<Vec<_>>().into(),
+            Selection::Last => {}
+        }
+        res["selection"] = sel;
+        let _ = selections;
+    }
+    if !matrix.is_empty() && (cfg.method == Method::Multitask || matrix.len() == n_done) {
+        res["matrix"] = matrix.into();
+        res["report_episodes"] = cfg.eval.as_ref().map(|e| e.report_episodes).unwrap_or(0).into();
+    }
+    if cfg.method.uses_experts() {
+        res["submodules"] = SUBMODULES.to_vec().into();
+        res["experts"] = states.iter().map(|s| vec![s.experts; SUBMODULES.len()]).collect::<Vec<_>>().into();
+    }
+    if cfg.method == Method::Dmpel {
+        res["replay_bytes"] = states.iter().map(|s| s.replay_bytes).collect::<Vec<_>>().into();
+        res["er_bytes"] = states.iter().map(|s| s.er_bytes).collect::<Vec<_>>().into();
+        res["activation"] = states.iter().map(|s| s.activation.clone()).collect::<Vec<_>>().into();
+        res["replay_loss"] = states.iter().map(|s| s.replay_loss.clone()).collect::<Vec<_>>().into();
+        if let Some(Some(v)) = reports.last() {
+            if let Some(c) = v.get("coefficients").filter(|c| !c.is_null()) {
+                res["trajectory"] = serde_json::json!({
+                    "task": c["task_id"], "init_state": c["init_state"], "coefficients": c["steps"]});
+            }
+        }
+    }
+    let path = ctx.run.join("results.json");
+    write_atomic(&path, &serde_json::to_string_pretty(&res)?)?;
+    Ok(path)
+}

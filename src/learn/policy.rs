@@ -1,0 +1,510 @@
+//! The DMPEL base policy (METHOD.md §2) assembled from the building blocks, with every
+//! adapted linear layer an expert library ([`LoraLinear`]).
+//!
+//! Per step the tokens are `[joint, gripper, camera 0, camera 1, …]` (the release's
+//! order); FiLM from the text embedding modulates every token; a block-causal
+//! transformer runs over the T·N tokens; the GMM head reads the joint token of each step.
+//!
+//! The M = 6 sub-modules, each with its own router coefficient group:
+//!
+//! | group | sub-module | adapted layers |
+//! |---|---|---|
+//! | 0 | vision | one projection per camera on the frozen image embedding (or the CLIP blocks ≥ tap, q and v) |
+//! | 1 | text | a projection on the frozen text embedding |
+//! | 2 | state | joint and gripper projections |
+//! | 3 | fusion | the FiLM MLP |
+//! | 4 | temporal | q and v of every transformer layer |
+//! | 5 | head | every linear layer of the GMM head |
+//!
+//! The frozen encoders run outside the policy when it trains from caches; pretraining
+//! runs them inside ([`Encoders`]) and trains them too.
+
+use std::collections::BTreeMap;
+
+use candle_core::{DType, Device, Tensor, Var, D};
+use candle_nn::{VarBuilder, VarMap};
+use serde::{Deserialize, Serialize};
+
+use super::attention::BlockCausalAttention;
+use super::film::Film;
+use super::frozen::Lin;
+use super::gmm::{gmm_nll, mode_mean};
+use super::lora::{LoraConfig, LoraLinear};
+use super::ops::{gelu, layer_norm};
+use super::rng::SplitMix64;
+use super::{shape_err, Result};
+use crate::embed::clip::ClipConfig;
+
+/// The sub-modules, in coefficient-group order.
+pub const SUBMODULES: [&str; 6] = ["vision", "text", "state", "fusion", "temporal", "head"];
+pub const VISION: usize = 0;
+pub const TEXT: usize = 1;
+pub const STATE: usize = 2;
+pub const FUSION: usize = 3;
+pub const TEMPORAL: usize = 4;
+pub const HEAD: usize = 5;
+
+/// Sizes of the policy. Two presets: [`PolicyConfig::paper`] and [`PolicyConfig::cpu`].
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct PolicyConfig {
+    pub preset: String,
+    /// Token width of the temporal transformer.
+    pub embed: usize,
+    pub layers: usize,
+    pub heads: usize,
+    pub mlp: usize,
+    /// GMM modes.
+    pub modes: usize,
+    pub film_hidden: usize,
+    pub head_hidden: usize,
+    /// Expert rank in the CLIP blocks (tap path) and elsewhere.
+    pub rank_clip: usize,
+    pub rank: usize,
+    /// Context length T (steps).
+    pub context: usize,
+    pub dropout: f64,
+    pub action_dim: usize,
+    pub joint_dim: usize,
+    pub gripper_dim: usize,
+    /// The camera keys, in token order (`obs/agentview_rgb`, `obs/eye_in_hand_rgb`).
+    pub cameras: Vec<String>,
+    /// Width of a frozen image embedding (the tower's hidden size) and of the text one.
+    pub image_dim: usize,
+    pub text_dim: usize,
+    /// Bias experts b_j (the paper: LIBERO-Long only).
+    pub bias_experts: bool,
+    /// The encoders' configuration (CLIP layout).
+    pub clip: ClipConfig,
+}
+
+impl PolicyConfig {
+    /// The paper's sizes on ViT-B/16.
+    pub fn paper(cameras: Vec<String>) -> Self {
+        let clip = ClipConfig::vit_b16();
+        PolicyConfig {
+            preset: "paper".into(),
+            embed: 768,
+            layers: 6,
+            heads: 8,
+            mlp: 1024,
+            modes: 5,
+            film_hidden: 256,
+            head_hidden: 256,
+            rank_clip: 8,
+            rank: 16,
+            context: 10,
+            dropout: 0.15,
+            action_dim: 7,
+            joint_dim: 7,
+            gripper_dim: 2,
+            cameras,
+            image_dim: clip.vision_config.hidden_size,
+            text_dim: clip.projection_dim,
+            bias_experts: false,
+            clip,
+        }
+    }
+
+    /// The embedded default's sizes: a small CLIP-layout encoder trained from scratch at
+    /// 128×128 (patch 16, width 64, 2 blocks) and a 2-layer, 64-wide transformer, so
+    /// that pretraining, three lifelong methods and closed-loop evaluation fit about an
+    /// hour on two CPU cores. Ranks stay at the paper's (8 in CLIP blocks, 16 elsewhere,
+    /// capped by the layer's width).
+    pub fn cpu(cameras: Vec<String>) -> Self {
+        let mut clip = ClipConfig::vit_b16();
+        let v = &mut clip.vision_config;
+        v.hidden_size = 64;
+        v.intermediate_size = 128;
+        v.num_hidden_layers = 2;
+        v.num_attention_heads = 2;
+        v.image_size = 128;
+        v.patch_size = 16;
+        let t = &mut clip.text_config;
+        t.hidden_size = 64;
+        t.intermediate_size = 128;
+        t.num_hidden_layers = 1;
+        t.num_attention_heads = 2;
+        t.max_position_embeddings = crate::embed::tokenizer::TEXT_TOKENS;
+        clip.projection_dim = 64;
+        PolicyConfig {
+            preset: "cpu".into(),
+            embed: 64,
+            layers: 2,
+            heads: 4,
+            mlp: 128,
+            modes: 5,
+            film_hidden: 64,
+            head_hidden: 64,
+            rank_clip: 8,
+            rank: 16,
+            context: 10,
+            dropout: 0.1,
+            action_dim: 7,
+            joint_dim: 7,
+            gripper_dim: 2,
+            cameras,
+            image_dim: clip.vision_config.hidden_size,
+            text_dim: clip.projection_dim,
+            bias_experts: false,
+            clip,
+        }
+    }
+
+    pub fn tokens_per_step(&self) -> usize {
+        2 + self.cameras.len()
+    }
+
+    /// The router's input width: image embeddings of every camera, text, joint, gripper.
+    pub fn router_input(&self) -> usize {
+        self.cameras.len() * self.image_dim + self.text_dim + self.joint_dim + self.gripper_dim
+    }
+}
+
+/// One temporal transformer layer (pre-norm).
+#[derive(Clone, Debug)]
+struct TemporalLayer {
+    ln1: (Tensor, Tensor),
+    attn: BlockCausalAttention,
+    ln2: (Tensor, Tensor),
+    fc1: Lin,
+    fc2: Lin,
+}
+
+/// Inputs of one batch, encoders already applied: per camera (B, T, image_dim), text
+/// (B, text_dim), joint (B, T, 7), gripper (B, T, 2).
+#[derive(Clone, Debug)]
+pub struct Inputs {
+    pub images: Vec<Tensor>,
+    pub text: Tensor,
+    pub joint: Tensor,
+    pub gripper: Tensor,
+}
+
+impl Inputs {
+    /// The router's input r: per-sample means over the window's valid steps (mask
+    /// (B, T), 1 = valid) of every camera's embedding, the text, mean joint and gripper.
+    pub fn router_input(&self, mask: &Tensor) -> Result<Tensor> {
+        let m = mask.unsqueeze(2)?; // (B, T, 1)
+        let n = mask.sum_keepdim(1)?; // (B, 1)
+        let mean = |x: &Tensor| -> Result<Tensor> { Ok(x.broadcast_mul(&m)?.sum(1)?.broadcast_div(&n)?) };
+        let mut parts = Vec::new();
+        for im in &self.images {
+            parts.push(mean(im)?);
+        }
+        parts.push(self.text.clone());
+        parts.push(mean(&self.joint)?);
+        parts.push(mean(&self.gripper)?);
+        Ok(Tensor::cat(&parts, 1)?.detach())
+    }
+}
+
+/// The GMM parameters of every step: means and scales (B, T, K, A), logits (B, T, K).
+pub struct GmmOut {
+    pub means: Tensor,
+    pub scales: Tensor,
+    pub logits: Tensor,
+}
+
+impl GmmOut {
+    /// Masked mean NLL of the actions (B, T, A) over valid steps (mask (B, T)).
+    pub fn nll(&self, actions: &Tensor, mask: &Tensor) -> Result<Tensor> {
+        let (b, t, k, a) = self.means.dims4()?;
+        let per = gmm_nll(
+            &self.means.reshape((b * t, k, a))?,
+            &self.scales.reshape((b * t, k, a))?,
+            &self.logits.reshape((b * t, k))?,
+            &actions.reshape((b * t, a))?,
+        )?; // (B·T)
+        let m = mask.reshape(b * t)?;
+        Ok(((per * &m)?.sum_all()? / m.sum_all()?.to_scalar::<f32>()?.max(1.0) as f64)?)
+    }
+
+    /// Per-sample NLL summed over valid steps and the number of valid steps: for held-out evaluation.
+    pub fn nll_sum(&self, actions: &Tensor, mask: &Tensor) -> Result<(f64, f64)> {
+        let (b, t, k, a) = self.means.dims4()?;
+        let per = gmm_nll(
+            &self.means.reshape((b * t, k, a))?,
+            &self.scales.reshape((b * t, k, a))?,
+            &self.logits.reshape((b * t, k))?,
+            &actions.reshape((b * t, a))?,
+        )?;
+        let m = mask.reshape(b * t)?;
+        Ok(((per * &m)?.sum_all()?.to_scalar::<f32>()? as f64, m.sum_all()?.to_scalar::<f32>()? as f64))
+    }
+
+    /// The action of step `t` of every sample: the mean of its likeliest mode, (B, A).
+    pub fn action(&self, t: usize) -> Result<Tensor> {
+        let means = self.means.narrow(1, t, 1)?.squeeze(1)?;
+        let logits = self.logits.narrow(1, t, 1)?.squeeze(1)?;
+        mode_mean(&means, &logits)
+    }
+}
+
+/// The base policy with its expert libraries.
+pub struct Policy {
+    pub cfg: PolicyConfig,
+    pub vision: Vec<LoraLinear>,
+    pub text: LoraLinear,
+    pub joint: LoraLinear,
+    pub gripper: LoraLinear,
+    pub film: Film,
+    pos: Tensor,   // (T, E)
+    kinds: Tensor, // (N, E) token-kind embedding
+    layers: Vec<TemporalLayer>,
+    ln_f: (Tensor, Tensor),
+    pub head: Vec<LoraLinear>, // hidden, hidden, out
+    device: Device,
+}
+
+/// The adapted layers of one sub-module.
+pub struct GroupLayers<'a> {
+    pub group: usize,
+    pub layers: Vec<(String, &'a LoraLinear)>,
+}
+
+impl Policy {
+    /// Builds the policy's tensors under `vb` (names as in the module docs). With a
+    /// `VarMap`-backed builder every base tensor is a `Var`.
+    pub fn new(cfg: PolicyConfig, vb: VarBuilder) -> Result<Self> {
+        let e = cfg.embed;
+        let rank = |d_in: usize, d_out: usize| cfg.rank.min(d_in).min(d_out).max(1);
+        let lora = |vb: VarBuilder, d_in: usize, d_out: usize| -> Result<LoraLinear> {
+            let mut c = LoraConfig::new(d_in, d_out, rank(d_in, d_out));
+            c.bias_experts = cfg.bias_experts;
+            LoraLinear::new(vb, c, true)
+        };
+        let vv = vb.pp("vision");
+        let vision = cfg
+            .cameras
+            .iter()
+            .map(|c| lora(vv.pp(camera_name(c)), cfg.image_dim, e))
+            .collect::<Result<Vec<_>>>()?;
+        let text = lora(vb.pp("text").pp("proj"), cfg.text_dim, cfg.text_dim)?;
+        let joint = lora(vb.pp("state").pp("joint"), cfg.joint_dim, e)?;
+        let gripper = lora(vb.pp("state").pp("gripper"), cfg.gripper_dim, e)?;
+        let mut film = Film::new(vb.pp("fusion"), cfg.text_dim, cfg.film_hidden, e, cfg.rank)?;
+        for l in [&mut film.l1, &mut film.l2] {
+            let c = l.config().clone();
+            let r = rank(c.d_in, c.d_out);
+            if r != c.rank || cfg.bias_experts {
+                let (w, b) = l.base();
+                *l = LoraLinear::from_base(w.clone(), b.cloned(), r, cfg.bias_experts)?;
+            }
+        }
+        let tv = vb.pp("temporal");
+        let n = cfg.tokens_per_step();
+        let pos = tv.get((cfg.context, e), "pos")?;
+        let kinds = tv.get((n, e), "kinds")?;
+        let ln = |vb: VarBuilder| -> Result<(Tensor, Tensor)> { Ok((vb.get(e, "weight")?, vb.get(e, "bias")?)) };
+        let mut layers = Vec::new();
+        for i in 0..cfg.layers {
+            let lv = tv.pp("layers").pp(i);
+            let mut attn = BlockCausalAttention::new(lv.pp("attn"), e, cfg.heads, n, rank(e, e))?;
+            if cfg.bias_experts {
+                for l in [&mut attn.q, &mut attn.v] {
+                    let (w, b) = l.base();
+                    *l = LoraLinear::from_base(w.clone(), b.cloned(), rank(e, e), true)?;
+                }
+            }
+            layers.push(TemporalLayer {
+                ln1: ln(lv.pp("ln1"))?,
+                attn,
+                ln2: ln(lv.pp("ln2"))?,
+                fc1: Lin::new(lv.pp("fc1"), e, cfg.mlp, true)?,
+                fc2: Lin::new(lv.pp("fc2"), cfg.mlp, e, true)?,
+            });
+        }
+        let ln_f = ln(tv.pp("ln_f"))?;
+        let hv = vb.pp("head");
+        let (h, k, a) = (cfg.head_hidden, cfg.modes, cfg.action_dim);
+        let head = vec![
+            lora(hv.pp("l1"), e, h)?,
+            lora(hv.pp("l2"), h, h)?,
+            lora(hv.pp("out"), h, 2 * k * a + k)?,
+        ];
+        let device = pos.device().clone();
+        Ok(Policy { cfg, vision, text, joint, gripper, film, pos, kinds, layers, ln_f, head, device })
+    }
+
+    pub fn device(&self) -> &Device {
+        &self.device
+    }
+
+    /// Every adapted layer, by sub-module, with its checkpoint name.
+    pub fn groups(&self) -> Vec<GroupLayers<'_>> {
+        let mut g: Vec<GroupLayers> = (0..SUBMODULES.len()).map(|group| GroupLayers { group, layers: vec![] }).collect();
+        for (c, l) in self.cfg.cameras.iter().zip(&self.vision) {
+            g[VISION].layers.push((format!("vision.{}", camera_name(c)), l));
+        }
+        g[TEXT].layers.push(("text.proj".into(), &self.text));
+        g[STATE].layers.push(("state.joint".into(), &self.joint));
+        g[STATE].layers.push(("state.gripper".into(), &self.gripper));
+        g[FUSION].layers.push(("fusion.l1".into(), &self.film.l1));
+        g[FUSION].layers.push(("fusion.l2".into(), &self.film.l2));
+        for (i, l) in self.layers.iter().enumerate() {
+            g[TEMPORAL].layers.push((format!("temporal.layers.{i}.attn.q"), &l.attn.q));
+            g[TEMPORAL].layers.push((format!("temporal.layers.{i}.attn.v"), &l.attn.v));
+        }
+        for (n, l) in ["l1", "l2", "out"].iter().zip(&self.head) {
+            g[HEAD].layers.push((format!("head.{n}"), l));
+        }
+        g
+    }
+
+    /// Every adapted layer, mutable, in the order of [`Policy::groups`].
+    pub fn lora_layers_mut(&mut self) -> Vec<(usize, &mut LoraLinear)> {
+        let mut out: Vec<(usize, &mut LoraLinear)> = Vec::new();
+        for l in &mut self.vision {
+            out.push((VISION, l));
+        }
+        out.push((TEXT, &mut self.text));
+        out.push((STATE, &mut self.joint));
+        out.push((STATE, &mut self.gripper));
+        out.push((FUSION, &mut self.film.l1));
+        out.push((FUSION, &mut self.film.l2));
+        for l in &mut self.layers {
+            out.push((TEMPORAL, &mut l.attn.q));
+            out.push((TEMPORAL, &mut l.attn.v));
+        }
+        for l in &mut self.head {
+            out.push((HEAD, l));
+        }
+        out
+    }
+
+    /// Marks which sub-modules' base weights train (full fine-tuning) and which are frozen.
+    pub fn set_base_trainable(&mut self, groups: &[usize]) {
+        let on = |g: usize| groups.contains(&g);
+        for (g, l) in self.lora_layers_mut() {
+            l.train_base = on(g);
+        }
+        let t = on(TEMPORAL);
+        for l in &mut self.layers {
+            l.attn.k.trainable = t;
+            l.attn.out.trainable = t;
+            l.fc1.trainable = t;
+            l.fc2.trainable = t;
+        }
+    }
+
+    /// Experts per layer (the same in every layer: one per task, minus pruned ones).
+    pub fn experts(&self) -> usize {
+        self.text.library.len()
+    }
+
+    /// Adds one expert to every adapted layer (A orthogonal to the layer's others, B = 0).
+    pub fn add_experts(&mut self, seed: u64) -> Result<()> {
+        for (i, (_, l)) in self.lora_layers_mut().into_iter().enumerate() {
+            l.library.add_expert(seed.wrapping_add(i as u64 * 0x9E37_79B9))?;
+        }
+        Ok(())
+    }
+
+    /// The trainable expert tensors (the newest expert of every layer).
+    pub fn expert_vars(&mut self) -> Vec<Var> {
+        self.lora_layers_mut().into_iter().flat_map(|(_, l)| l.library.trainable_vars()).collect()
+    }
+
+    /// Runs the policy: `c` holds the coefficients (B, M·D) or `None` when there are no
+    /// experts; `dropout` draws the transformer's dropout masks (training only).
+    pub fn forward(&self, x: &Inputs, c: Option<&Tensor>, mut dropout: Option<&mut SplitMix64>) -> Result<GmmOut> {
+        let cfg = &self.cfg;
+        let (b, t, _) = x.joint.dims3()?;
+        if t > cfg.context {
+            return Err(shape_err("policy", format!("{t} steps exceed the context of {}", cfg.context)));
+        }
+        if x.images.len() != cfg.cameras.len() {
+            return Err(shape_err("policy", format!("{} cameras, expected {}", x.images.len(), cfg.cameras.len())));
+        }
+        let d = self.experts();
+        let groups: Vec<Tensor> = match c {
+            Some(c) if d > 0 => (0..SUBMODULES.len()).map(|g| c.narrow(1, g * d, d)).collect::<candle_core::Result<_>>()?,
+            _ => vec![Tensor::zeros((b, 1), DType::F32, &self.device)?; SUBMODULES.len()],
+        };
+        let e = cfg.embed;
+        let text = self.text.forward(&x.text, &groups[TEXT])?; // (B, text_dim)
+        let mut tokens = vec![
+            self.joint.forward(&x.joint, &groups[STATE])?,
+            self.gripper.forward(&x.gripper, &groups[STATE])?,
+        ];
+        for (l, im) in self.vision.iter().zip(&x.images) {
+            tokens.push(l.forward(im, &groups[VISION])?);
+        }
+        let n = tokens.len();
+        let x0 = Tensor::stack(&tokens, 2)?; // (B, T, N, E)
+        let x0 = x0.broadcast_add(&self.kinds.reshape((1, 1, n, e))?)?;
+        let x0 = x0.broadcast_add(&self.pos.narrow(0, 0, t)?.reshape((1, t, 1, e))?)?;
+        let x0 = x0.reshape((b, t * n, e))?;
+        let mut h = self.film.forward(&text, &x0, &groups[FUSION])?; // (B, T·N, E)
+        for layer in &self.layers {
+            let a = layer.attn.forward(&layer_norm(&h, &layer.ln1.0, &layer.ln1.1, 1e-5)?, &groups[TEMPORAL])?;
+            h = (h + drop(&a, cfg.dropout, dropout.as_deref_mut())?)?;
+            let m = layer.fc2.forward(&gelu(&layer.fc1.forward(&layer_norm(&h, &layer.ln2.0, &layer.ln2.1, 1e-5)?)?)?)?;
+            h = (h + drop(&m, cfg.dropout, dropout.as_deref_mut())?)?;
+        }
+        let h = layer_norm(&h, &self.ln_f.0, &self.ln_f.1, 1e-5)?;
+        let j = h.reshape((b, t, n, e))?.narrow(2, 0, 1)?.squeeze(2)?; // joint tokens (B, T, E)
+        let z = gelu(&self.head[0].forward(&j, &groups[HEAD])?)?;
+        let z = gelu(&self.head[1].forward(&z, &groups[HEAD])?)?;
+        let o = self.head[2].forward(&z, &groups[HEAD])?; // (B, T, 2KA + K)
+        let (k, a) = (cfg.modes, cfg.action_dim);
+        let means = o.narrow(D::Minus1, 0, k * a)?.reshape((b, t, k, a))?;
+        let scales = o.narrow(D::Minus1, k * a, k * a)?.reshape((b, t, k, a))?;
+        let logits = o.narrow(D::Minus1, 2 * k * a, k)?;
+        Ok(GmmOut { means, scales, logits })
+    }
+
+    /// Every tensor of the policy by checkpoint name: base weights (from `base`), every
+    /// layer's experts.
+    pub fn expert_tensors(&self) -> BTreeMap<String, Tensor> {
+        let mut out = BTreeMap::new();
+        for g in self.groups() {
+            for (name, l) in g.layers {
+                for (n, t) in l.library.named_tensors() {
+                    out.insert(format!("{name}.{n}"), t);
+                }
+            }
+        }
+        out
+    }
+}
+
+fn drop(x: &Tensor, p: f64, rng: Option<&mut SplitMix64>) -> Result<Tensor> {
+    match rng {
+        Some(rng) if p > 0.0 => {
+            let keep: Vec<f32> =
+                (0..x.elem_count()).map(|_| if rng.uniform() < p { 0.0 } else { (1.0 / (1.0 - p)) as f32 }).collect();
+            Ok((x * Tensor::from_vec(keep, x.shape(), x.device())?)?)
+        }
+        _ => Ok(x.clone()),
+    }
+}
+
+/// `obs/agentview_rgb` → `agentview_rgb`: a camera's name inside tensor names.
+pub fn camera_name(key: &str) -> String {
+    key.rsplit('/').next().unwrap_or(key).replace('.', "_")
+}
+
+/// Seeded initialisation of every `Var` in `vm` (sorted by name, so it does not depend
+/// on construction order or candle's RNG): biases 0, norm scales 1, everything else
+/// normal with std 0.02 (CLIP's and GPT's initialisation).
+pub fn init_vars(vm: &VarMap, seed: u64) -> Result<()> {
+    let data = vm.data().lock().map_err(|_| shape_err("init", "var map lock poisoned"))?;
+    let mut names: Vec<&String> = data.keys().collect();
+    names.sort();
+    let mut rng = SplitMix64::new(seed);
+    for name in names {
+        let v = &data[name];
+        let shape = v.shape().clone();
+        let is_norm = name.contains("ln") || name.contains("norm") || name.contains("layrnorm");
+        let t = if name.ends_with(".bias") {
+            Tensor::zeros(shape, v.dtype(), v.device())?
+        } else if is_norm && name.ends_with(".weight") {
+            Tensor::ones(shape, v.dtype(), v.device())?
+        } else {
+            (rng.normal_tensor(shape, v.dtype(), v.device())? * 0.02)?
+        };
+        v.set(&t)?;
+    }
+    Ok(())
+}

@@ -1,0 +1,185 @@
+//! `dmpel-learn pretrain`: multitask behaviour cloning with full fine-tuning of the
+//! whole policy, encoders included (METHOD.md §2, "Pretraining"). Its checkpoint is what
+//! lifelong learning freezes and what `cache-embeddings` computes caches from.
+//!
+//! Encoders start from CLIP weights when given (`--clip DIR`, HF layout) or from scratch
+//! (seeded init and a word-level tokenizer built from the task instructions).
+
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use anyhow::{bail, Context};
+use candle_core::{DType, Device, Tensor};
+use candle_nn::VarBuilder;
+
+use super::checkpoint::{save_pretrained, varmap_tensors, PretrainedConfig};
+use super::data::{frame_batch, samples, shuffle, Manifest, Source, TaskData};
+use super::encoders::{write_word_tokenizer, Encoders};
+use super::policy::{init_vars, Inputs, Policy, PolicyConfig};
+use super::rng::SplitMix64;
+use super::train::{OptimConfig, Trainer};
+use crate::embed::clip::{ClipText, ClipVision};
+use crate::embed::preprocess::ImageSize;
+use crate::embed::tokenizer::{ClipTokenizer, TEXT_TOKENS};
+
+pub struct PretrainOptions {
+    pub manifest: Manifest,
+    pub preset: String,
+    pub clip: Option<PathBuf>,
+    pub epochs: usize,
+    pub batch: usize,
+    pub optim: OptimConfig,
+    pub seed: u64,
+    pub out: PathBuf,
+    pub overwrite: bool,
+    pub device: Device,
+}
+
+pub const CAMERAS: [&str; 2] = ["obs/agentview_rgb", "obs/eye_in_hand_rgb"];
+
+pub fn preset(name: &str) -> anyhow::Result<PolicyConfig> {
+    let cams = CAMERAS.iter().map(|s| s.to_string()).collect();
+    match name {
+        "cpu" => Ok(PolicyConfig::cpu(cams)),
+        "paper" => Ok(PolicyConfig::paper(cams)),
+        other => bail!("--preset `{other}`: expected `cpu` or `paper`"),
+    }
+}
+
+/// Runs pretraining; returns the checkpoint folder.
+pub fn pretrain(opts: &PretrainOptions, log: &dyn Fn(String)) -> anyhow::Result<PathBuf> {
+    if opts.out.exists() && !opts.overwrite {
+        bail!("{}: already exists (pass --overwrite to replace it)", opts.out.display());
+    }
+    let dev = &opts.device;
+    let mut cfg = preset(&opts.preset)?;
+    let work = tempfile::tempdir()?;
+    let tokenizer_path: PathBuf;
+    let varmap = candle_nn::VarMap::new();
+    let vb = VarBuilder::from_varmap(&varmap, DType::F32, dev);
+    let enc_vb = vb.pp("encoders").pp("clip");
+    // Data first: the instructions make the tokenizer of a from-scratch text tower.
+    let t0 = Instant::now();
+    let tasks = opts
+        .manifest
+        .tasks
+        .iter()
+        .map(|t| TaskData::load(t, &cfg, Source::Frames).map_err(anyhow::Error::from))
+        .collect::<anyhow::Result<Vec<_>>>()?;
+    let frame = tasks[0].frame;
+    let convention = tasks[0].convention.clone();
+    if let Some(t) = tasks.iter().find(|t| t.frame != frame || t.convention != convention) {
+        bail!("{}: frames are {:?} {}, the first task's are {frame:?} {convention}", t.spec.prepared.display(), t.frame, t.convention);
+    }
+    let steps: usize = tasks.iter().map(|t| t.steps()).sum();
+    log(format!("pretrain: {} tasks, {} steps loaded in {:.1}s", tasks.len(), steps, t0.elapsed().as_secs_f64()));
+    let instructions: Vec<String> = tasks.iter().map(|t| t.instruction.clone()).collect();
+    let image_size;
+    match &opts.clip {
+        Some(dir) => {
+            let files = crate::embed::locate(Some(dir))?;
+            cfg.clip = files.config.clone();
+            cfg.image_dim = cfg.clip.vision_config.hidden_size;
+            cfg.text_dim = cfg.clip.projection_dim;
+            tokenizer_path = files.tokenizer.clone();
+            image_size = ImageSize::Native;
+            // build, then set from the CLIP weights
+            ClipVision::new(&cfg.clip, enc_vb.clone())?;
+            ClipText::new(&cfg.clip, enc_vb.clone())?;
+            Policy::new(cfg.clone(), vb.clone())?;
+            init_vars(&varmap, opts.seed)?;
+            let clip = candle_core::safetensors::load(&files.weights, dev)?;
+            let data = varmap.data().lock().map_err(|_| anyhow::anyhow!("lock"))?;
+            for (name, var) in data.iter() {
+                if let Some(rest) = name.strip_prefix("encoders.clip.") {
+                    let t = clip.get(rest).with_context(|| format!("{}: no tensor `{rest}`", files.weights.display()))?;
+                    var.set(&t.to_dtype(DType::F32)?.reshape(var.shape())?)?;
+                }
+            }
+        }
+        None => {
+            tokenizer_path = work.path().join("tokenizer.json");
+            let vocab = write_word_tokenizer(&instructions, &tokenizer_path)?;
+            cfg.clip.text_config.vocab_size = vocab;
+            image_size = ImageSize::Native;
+            ClipVision::new(&cfg.clip, enc_vb.clone())?;
+            ClipText::new(&cfg.clip, enc_vb.clone())?;
+            Policy::new(cfg.clone(), vb.clone())?;
+            init_vars(&varmap, opts.seed)?;
+        }
+    }
+    let mut enc = Encoders::new(
+        ClipVision::new(&cfg.clip, enc_vb.clone())?,
+        ClipText::new(&cfg.clip, enc_vb.clone())?,
+        ClipTokenizer::from_file(&tokenizer_path, TEXT_TOKENS)?,
+        frame,
+        &convention,
+        image_size,
+    )?;
+    enc.set_differentiable(true);
+    let mut policy = Policy::new(cfg.clone(), vb.clone())?;
+    policy.set_base_trainable(&[0, 1, 2, 3, 4, 5]);
+
+    let mut all: Vec<_> = tasks.iter().enumerate().flat_map(|(i, t)| samples(i, t, None)).collect();
+    let per_epoch = all.len().div_ceil(opts.batch);
+    let vars = varmap.all_vars();
+    let mut trainer = Trainer::new(vars, opts.optim.clone(), per_epoch * opts.epochs)?;
+    log(format!(
+        "pretrain: preset {}, {} trainable parameters, {} windows, {} batches of {} per epoch",
+        cfg.preset,
+        trainer.parameters(),
+        all.len(),
+        per_epoch,
+        opts.batch
+    ));
+    let mut rng = SplitMix64::new(opts.seed ^ 0x5052_4554);
+    let mut drop_rng = SplitMix64::new(opts.seed ^ 0x4452_4f50);
+    let mut losses = Vec::new();
+    for epoch in 1..=opts.epochs {
+        let te = Instant::now();
+        shuffle(&mut all, &mut rng);
+        let mut sum = 0.0;
+        for chunk in all.chunks(opts.batch) {
+            let fb = frame_batch(&tasks, chunk, &cfg, dev)?;
+            let (b, t) = (chunk.len(), cfg.context);
+            let images = fb
+                .frames
+                .iter()
+                .map(|f| Ok(enc.embed_frames(f, dev)?.reshape((b, t, cfg.image_dim))?))
+                .collect::<anyhow::Result<Vec<_>>>()?;
+            let texts = enc.embed_texts(&instructions.iter().map(String::as_str).collect::<Vec<_>>())?; // (tasks, P)
+            let idx = Tensor::from_vec(fb.tasks.iter().map(|&i| i as u32).collect::<Vec<_>>(), b, dev)?;
+            let text = texts.index_select(&idx, 0)?;
+            let inputs = Inputs { images, text, joint: fb.joint, gripper: fb.gripper };
+            let out = policy.forward(&inputs, None, Some(&mut drop_rng))?;
+            let loss = out.nll(&fb.actions, &fb.mask)?;
+            sum += loss.to_scalar::<f32>()? as f64;
+            trainer.step(&loss)?;
+        }
+        let mean = sum / per_epoch as f64;
+        losses.push(mean);
+        log(format!("pretrain: epoch {epoch}/{} loss {mean:.4} ({:.1}s)", opts.epochs, te.elapsed().as_secs_f64()));
+    }
+    let pcfg = PretrainedConfig {
+        format: crate::embed::POLICY_FORMAT.into(),
+        clip: cfg.clip.clone(),
+        policy: cfg.clone(),
+        image_size,
+        image_convention: convention.clone(),
+        tasks: instructions,
+    };
+    let tensors = varmap_tensors(&varmap)?;
+    save_pretrained(&opts.out, &pcfg, &tensors, &tokenizer_path)?;
+    let state = serde_json::json!({"epochs": opts.epochs, "losses": losses, "seed": opts.seed,
+        "optim": opts.optim, "batch": opts.batch, "wall_s": t0.elapsed().as_secs_f64()});
+    std::fs::write(opts.out.join("state.json"), serde_json::to_string_pretty(&state)?)?;
+    Ok(opts.out.clone())
+}
+
+/// Reads a pretrained checkpoint's encoders for inference (frozen, fused kernels).
+pub fn load_encoders(dir: &Path, frame: (usize, usize), convention: &str, device: &Device) -> anyhow::Result<Encoders> {
+    let files = crate::embed::locate(Some(dir))?;
+    let enc = crate::embed::Encoder::load(&files, device)?;
+    let cfg = super::checkpoint::read_pretrained_config(dir)?;
+    Encoders::new(enc.vision, enc.text, enc.tokenizer, frame, convention, cfg.image_size)
+}
