@@ -7,3 +7,4 @@ pub mod embed;
 pub mod format;
 pub mod learn;
 pub mod libero;
+pub mod metrics;
