@@ -8,3 +8,4 @@ pub mod format;
 pub mod learn;
 pub mod libero;
 pub mod metrics;
+pub mod report;

@@ -103,12 +103,14 @@ pub fn lifelong(data: &SuccessData) -> Result<Metrics, MetricsError> {
     let k_f = kappa as f64;
     let m = &data.matrix;
     let (mut fwt, mut nbt, mut auc) = (0.0, 0.0, 0.0);
-    for k in 0..kappa {
+    // `validate` made every index below exist: row l has l + 1 entries, one curve per task.
+    for (k, curve) in data.curves.iter().enumerate() {
         let s_kk = m[k][k];
-        let held = held_curve(&data.curves[k], s_kk);
+        let held = held_curve(curve, s_kk);
         let mean_e = held.iter().sum::<f64>() / held.len() as f64;
         fwt += mean_e;
-        let later: Vec<f64> = (k + 1..kappa).map(|l| m[l][k]).collect();
+        // S_{l,K} for l > K: entry K of every later row.
+        let later: Vec<f64> = m[k + 1..].iter().map(|row| row[k]).collect();
         if !later.is_empty() {
             nbt += later.iter().map(|s_lk| s_kk - s_lk).sum::<f64>() / later.len() as f64;
         }

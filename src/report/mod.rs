@@ -1,0 +1,384 @@
+//! The run report (`dmpel-learn report`): finished runs' `results.json` → `report.md`
+//! with hand-written SVG figures.
+//!
+//! | module | what it is |
+//! |---|---|
+//! | [`results`] | serde types of `results.json` (`pipelines/RUNS.md`), the loader and its checks |
+//! | [`plots`] | the figures: success matrix, learning curves, expert activation, coefficient trajectory, storage, wall time |
+//! | [`svg`] | a small SVG writer |
+//!
+//! Output: `OUT/report.md` and `OUT/plots/` (one folder per run, `stages.svg`). Every
+//! input is read and checked and every figure rendered before anything is written; the
+//! plots folder is written under a temporary name and swapped in by renames, `report.md`
+//! is renamed over the old one. A `report.md` or `plots/` that this module did not write
+//! is never replaced (an error instead); other files in `OUT` are left alone.
+
+pub mod plots;
+pub mod results;
+pub mod svg;
+
+use std::fmt::Write as _;
+use std::io::{Read as _, Write as _};
+use std::path::{Path, PathBuf};
+
+pub use results::{load_run, Params, Results, Run, Seconds, Selection, SelectionSource, Trajectory, FORMAT};
+
+use plots::{human_bytes, human_seconds};
+
+/// The first line of every `report.md` this module writes; an existing `report.md`
+/// without it is not replaced.
+pub const REPORT_MARK: &str = "<!-- written by dmpel report";
+/// The file inside `plots/` that marks it as this module's.
+pub const PLOTS_MARK: &str = ".dmpel-report";
+
+/// Errors of the report: each names the file and, for bad content, the field.
+#[derive(Debug, thiserror::Error)]
+pub enum ReportError {
+    #[error("no runs given")]
+    NoRuns,
+    #[error("cannot read {}: {source}", path.display())]
+    Read { path: PathBuf, source: std::io::Error },
+    /// Bad content: `field` is a path into the JSON (`selection.success[1]`), `.` for the whole file.
+    #[error("{}", field_message(path, field, msg))]
+    Field { path: PathBuf, field: String, msg: String },
+    #[error("cannot write {}: {source}", path.display())]
+    Write { path: PathBuf, source: std::io::Error },
+    #[error("refusing to replace {}: it was not written by dmpel report; hint: choose another output directory", path.display())]
+    NotOurs { path: PathBuf },
+}
+
+fn field_message(path: &Path, field: &str, msg: &str) -> String {
+    if field.is_empty() || field == "." {
+        format!("{}: {msg}", path.display())
+    } else {
+        format!("{}: {field}: {msg}", path.display())
+    }
+}
+
+/// Writes `out_dir/report.md` (and `out_dir/plots/`) for the runs given (run directories
+/// or `results.json` files) and an optional stages file (a JSON object
+/// `{"stage name": seconds}` from the main job). Returns the path of `report.md`.
+pub fn write_report(runs: &[PathBuf], stages: Option<&Path>, out_dir: &Path) -> Result<PathBuf, ReportError> {
+    if runs.is_empty() {
+        return Err(ReportError::NoRuns);
+    }
+    let loaded = runs.iter().map(|p| load_run(p)).collect::<Result<Vec<Run>, _>>()?;
+    let stages = stages.map(|p| results::read_json::<Seconds>(p).map(|s| (p.to_path_buf(), s))).transpose()?;
+    let (markdown, files) = render(&loaded, stages.as_ref().map(|(p, s)| (p.as_path(), s)));
+    write_output(out_dir, &markdown, &files)
+}
+
+/// The report's Markdown and its figures (path under `plots/`, SVG text).
+pub fn render(runs: &[Run], stages: Option<(&Path, &Seconds)>) -> (String, Vec<(PathBuf, String)>) {
+    let mut md = String::new();
+    let mut files: Vec<(PathBuf, String)> = Vec::new();
+    let _ = writeln!(md, "{REPORT_MARK} {}; replaced on the next run -->", env!("CARGO_PKG_VERSION"));
+    let _ = writeln!(md, "# dmpel run report\n");
+    let _ = writeln!(
+        md,
+        "{} run{}. Metrics as METHOD.md §6 defines them: e\\*\\_K is the earliest best epoch on the \
+         selection set; S(K,K) is that checkpoint's success on the report set (disjoint initial \
+         states); FWT and AUC use the full selection curve held at S(K,K) from e\\*\\_K on (not the \
+         public release's counter of improving epochs); NBT averages S(K,K) − S(l,K) over l > K, the \
+         last task counting 0 in the mean over κ tasks; Final SR is the mean of the last row. \
+         Multitask runs have Final SR only.\n",
+        runs.len(),
+        if runs.len() == 1 { "" } else { "s" }
+    );
+
+    let slugs: Vec<String> = runs.iter().enumerate().map(|(i, r)| slug(i, &r.results.method)).collect();
+    let mut suites: Vec<&str> = Vec::new();
+    for r in runs {
+        if !suites.contains(&r.results.suite.as_str()) {
+            suites.push(&r.results.suite);
+        }
+    }
+    for suite in suites {
+        let members: Vec<usize> = (0..runs.len()).filter(|&i| runs[i].results.suite == suite).collect();
+        let title = if members.len() > 1 { "comparison" } else { "summary" };
+        let _ = writeln!(md, "## {suite}: {title}\n");
+        comparison_table(&mut md, runs, &members);
+    }
+
+    if let Some((path, stages)) = stages {
+        let _ = writeln!(md, "## Main job: wall time per stage\n");
+        let _ = writeln!(md, "From `{}`; total {}.\n", path.display(), human_seconds(stages.total()));
+        if !stages.0.is_empty() {
+            files.push((
+                PathBuf::from("stages.svg"),
+                plots::time_bars("wall time per stage of the main job", &stages.0),
+            ));
+            let _ = writeln!(md, "![wall time per stage](plots/stages.svg)\n");
+            let _ = writeln!(md, "| stage | wall time | seconds |\n|---|---|---|");
+            for (name, s) in &stages.0 {
+                let _ = writeln!(md, "| {} | {} | {s:.1} |", cell_text(name), human_seconds(*s));
+            }
+            let _ = writeln!(md);
+        }
+    }
+
+    for (i, run) in runs.iter().enumerate() {
+        run_section(&mut md, &mut files, i, run, &slugs[i]);
+    }
+    (md, files)
+}
+
+fn comparison_table(md: &mut String, runs: &[Run], members: &[usize]) {
+    let _ = writeln!(
+        md,
+        "| run | method | tasks | FWT | NBT | AUC | Final SR | trainable params | coef. replay | ER storage (20%) | wall time |"
+    );
+    let _ = writeln!(md, "|---|---|---|---|---|---|---|---|---|---|---|");
+    let mut proxy = false;
+    for &i in members {
+        let run = &runs[i];
+        let r = &run.results;
+        let m = &run.metrics;
+        let nll = r.selection.source == SelectionSource::HeldoutNll && !run.is_multitask();
+        proxy |= nll;
+        let mark = if nll { " †" } else { "" };
+        let tasks = if run.is_partial() {
+            format!("{} of {} (partial)", run.finished, r.tasks.len())
+        } else {
+            r.tasks.len().to_string()
+        };
+        let _ = writeln!(
+            md,
+            "| {} | {} | {tasks} | {}{mark} | {} | {}{mark} | {:.3} | {} | {} | {} | {} |",
+            i + 1,
+            cell_text(&r.method),
+            opt3(m.fwt),
+            opt3(m.nbt),
+            opt3(m.auc),
+            m.final_sr,
+            r.params.trainable.last().map_or("—".into(), u64::to_string),
+            r.replay_bytes.as_ref().and_then(|b| b.last()).map_or("—".into(), |&b| human_bytes(b)),
+            r.er_bytes.as_ref().and_then(|b| b.last()).map_or("—".into(), |&b| human_bytes(b)),
+            human_seconds(r.wall_s.total()),
+        );
+    }
+    let _ = writeln!(md);
+    if proxy {
+        let _ = writeln!(
+            md,
+            "† selection by held-out NLL: the selection curves in FWT and AUC are exp(−NLL) proxies, not success rates.\n"
+        );
+    }
+    let _ = writeln!(
+        md,
+        "Trainable params and storage are after the last finished task; wall time is the sum of the run's `wall_s`.\n"
+    );
+}
+
+fn run_section(md: &mut String, files: &mut Vec<(PathBuf, String)>, index: usize, run: &Run, slug: &str) {
+    let r = &run.results;
+    let sel = &r.selection;
+    let dir = PathBuf::from(slug);
+    let link = |name: &str| format!("plots/{slug}/{name}");
+    let _ = writeln!(md, "## Run {}: {} on {}\n", index + 1, cell_text(&r.method), cell_text(&r.suite));
+    let _ = writeln!(md, "- results: `{}`", run.path.display());
+    if run.is_partial() {
+        let _ = writeln!(
+            md,
+            "- tasks: {} of {} finished (partial run: metrics cover the finished tasks)",
+            run.finished,
+            r.tasks.len()
+        );
+    } else {
+        let _ = writeln!(md, "- tasks: {}", r.tasks.len());
+    }
+    let epochs: Vec<String> = sel.epochs.iter().map(u32::to_string).collect();
+    let _ = writeln!(
+        md,
+        "- selection: {} (`{}`), {} episodes per task and evaluated epoch, epochs {}",
+        sel.source.describe(),
+        source_name(sel.source),
+        sel.episodes,
+        epochs.join(", ")
+    );
+    if run.is_multitask() {
+        let chosen = sel.chosen.first().and_then(|&c| sel.epochs.get(c)).map_or("—".into(), u32::to_string);
+        let _ = writeln!(md, "- chosen epoch (earliest best of the run's own selection curve): {chosen}");
+    }
+    let _ = writeln!(md, "- report set: {} episodes per task", r.report_episodes);
+    let m = &run.metrics;
+    let _ = writeln!(
+        md,
+        "- FWT {} · NBT {} · AUC {} · Final SR {:.3}\n",
+        opt3(m.fwt),
+        opt3(m.nbt),
+        opt3(m.auc),
+        m.final_sr
+    );
+
+    // Per-task table.
+    let last = r.matrix.last().map(Vec::as_slice).unwrap_or(&[]);
+    let _ = writeln!(md, "| K | task id | task | e* (epoch) | S(K,K) | S(last,K) | trainable params |");
+    let _ = writeln!(md, "|---|---|---|---|---|---|---|");
+    let rows = if run.is_multitask() { r.tasks.len() } else { run.finished };
+    for k in 0..rows {
+        let chosen = if run.is_multitask() { None } else { sel.chosen.get(k) };
+        let e_star = chosen.and_then(|&c| sel.epochs.get(c)).map_or("—".into(), u32::to_string);
+        let s_kk = if run.is_multitask() { None } else { r.matrix.get(k).and_then(|row| row.get(k)) };
+        let _ = writeln!(
+            md,
+            "| {k} | {} | {} | {e_star} | {} | {} | {} |",
+            r.task_ids.get(k).map_or("—".into(), u32::to_string),
+            r.tasks.get(k).map_or("—".into(), |t| cell_text(t)),
+            s_kk.map_or("—".into(), |v| format!("{v:.3}")),
+            last.get(k).map_or("—".into(), |v| format!("{v:.3}")),
+            if run.is_multitask() {
+                "—".into()
+            } else {
+                r.params.trainable.get(k).map_or("—".into(), u64::to_string)
+            },
+        );
+    }
+    let _ = writeln!(md);
+
+    files.push((dir.join("matrix.svg"), plots::matrix_heatmap(&r.matrix, run.is_multitask())));
+    let _ = writeln!(md, "### Success matrix\n\n![success matrix]({})\n", link("matrix.svg"));
+
+    let held: Vec<f64> =
+        if run.is_multitask() { Vec::new() } else { (0..run.finished).map(|k| r.matrix[k][k]).collect() };
+    let proxy = sel.source == SelectionSource::HeldoutNll;
+    files.push((dir.join("curves.svg"), plots::learning_curves(&sel.epochs, &sel.success, &sel.chosen, &held, proxy)));
+    let _ = writeln!(md, "### Learning curves (selection set)\n\n![learning curves]({})\n", link("curves.svg"));
+
+    let names = r.submodules.as_deref().unwrap_or(&[]);
+    if let Some(activation) = &r.activation {
+        files.push((dir.join("activation.svg"), plots::activation_panels(names, activation)));
+        let _ =
+            writeln!(md, "### Expert activation per sub-module\n\n![expert activation]({})\n", link("activation.svg"));
+    }
+    if let Some(t) = &r.trajectory {
+        let task = r.tasks.get(t.task).map_or(String::new(), |n| format!(" ({n})"));
+        let caption =
+            format!("router coefficients over one episode: task {}{task}, initial state {}", t.task, t.init_state);
+        files.push((dir.join("trajectory.svg"), plots::trajectory_lines(names, &t.coefficients, &caption)));
+        let _ = writeln!(
+            md,
+            "### Coefficient trajectory\n\n{}.\n\n![coefficient trajectory]({})\n",
+            cell_text(&caption),
+            link("trajectory.svg")
+        );
+    }
+
+    let _ = writeln!(md, "### Parameters and storage\n");
+    let trainable = r.params.trainable.last().copied().unwrap_or(0);
+    let share = if r.params.total > 0 { 100.0 * trainable as f64 / r.params.total as f64 } else { 0.0 };
+    let _ = writeln!(
+        md,
+        "Trainable parameters for the last finished task: {trainable} of {} ({share:.2}%).\n",
+        r.params.total
+    );
+    if let Some(experts) = &r.experts {
+        let per: Vec<String> = names
+            .iter()
+            .zip(experts.last().map(Vec::as_slice).unwrap_or(&[]))
+            .map(|(n, d)| format!("{n} {d}"))
+            .collect();
+        let _ = writeln!(md, "Experts per sub-module after the last task: {}.\n", per.join(", "));
+    }
+    if r.replay_bytes.is_some() || r.er_bytes.is_some() {
+        files.push((dir.join("storage.svg"), plots::storage_bars(r.replay_bytes.as_deref(), r.er_bytes.as_deref())));
+        let _ = writeln!(md, "![storage]({})\n", link("storage.svg"));
+    }
+
+    let _ = writeln!(md, "### Wall time\n\nTotal {}.\n", human_seconds(r.wall_s.total()));
+    if !r.wall_s.0.is_empty() {
+        files.push((dir.join("wall.svg"), plots::time_bars("wall time per stage of this run", &r.wall_s.0)));
+        let _ = writeln!(md, "![wall time]({})\n", link("wall.svg"));
+    }
+}
+
+fn source_name(s: SelectionSource) -> &'static str {
+    match s {
+        SelectionSource::ClosedLoop => "closed-loop",
+        SelectionSource::HeldoutNll => "heldout-nll",
+    }
+}
+
+fn opt3(v: Option<f64>) -> String {
+    v.map_or("—".into(), |v| format!("{v:.3}"))
+}
+
+/// Text safe inside a Markdown table cell.
+fn cell_text(s: &str) -> String {
+    s.replace('|', "\\|").replace('\n', " ")
+}
+
+/// `run-01-dmpel`: the run's folder under `plots/`.
+fn slug(index: usize, method: &str) -> String {
+    let clean: String =
+        method.chars().map(|c| if c.is_ascii_alphanumeric() || c == '-' || c == '_' { c } else { '_' }).collect();
+    format!("run-{:02}-{clean}", index + 1)
+}
+
+fn write_err(path: &Path) -> impl FnOnce(std::io::Error) -> ReportError + '_ {
+    move |source| ReportError::Write { path: path.to_path_buf(), source }
+}
+
+/// Writes the report into `out_dir`: every file first under a temporary name, then
+/// renames. Returns the path of `report.md`.
+fn write_output(out_dir: &Path, markdown: &str, files: &[(PathBuf, String)]) -> Result<PathBuf, ReportError> {
+    std::fs::create_dir_all(out_dir).map_err(write_err(out_dir))?;
+    let report = out_dir.join("report.md");
+    let plots_dir = out_dir.join("plots");
+    if report.exists() && !starts_with_mark(&report)? {
+        return Err(ReportError::NotOurs { path: report });
+    }
+    if plots_dir.exists() && !plots_dir.join(PLOTS_MARK).is_file() {
+        return Err(ReportError::NotOurs { path: plots_dir });
+    }
+
+    // Everything that can fail on content or space happens here, under temporary names
+    // (removed on error when the temporaries drop).
+    let tmp = tempfile::Builder::new().prefix(".plots.tmp-").tempdir_in(out_dir).map_err(write_err(out_dir))?;
+    for (rel, text) in files {
+        let path = tmp.path().join(rel);
+        if let Some(parent) = path.parent() {
+            std::fs::create_dir_all(parent).map_err(write_err(parent))?;
+        }
+        std::fs::write(&path, text).map_err(write_err(&path))?;
+    }
+    let mark = tmp.path().join(PLOTS_MARK);
+    std::fs::write(&mark, format!("plots of dmpel report {}\n", env!("CARGO_PKG_VERSION")))
+        .map_err(write_err(&mark))?;
+    let mut md = tempfile::Builder::new().prefix(".report.md.tmp-").tempfile_in(out_dir).map_err(write_err(out_dir))?;
+    md.write_all(markdown.as_bytes()).and_then(|_| md.as_file().sync_all()).map_err(write_err(md.path()))?;
+
+    // The swap: old plots aside, new plots in, report.md over the old one, old plots removed.
+    let old = if plots_dir.exists() {
+        let aside = tempfile::Builder::new().prefix(".plots.old-").tempdir_in(out_dir).map_err(write_err(out_dir))?;
+        let aside = aside.keep();
+        if let Err(source) = std::fs::rename(&plots_dir, &aside) {
+            let _ = std::fs::remove_dir(&aside);
+            return Err(ReportError::Write { path: plots_dir, source });
+        }
+        Some(aside)
+    } else {
+        None
+    };
+    let new = tmp.keep();
+    if let Err(source) = std::fs::rename(&new, &plots_dir) {
+        if let Some(old) = &old {
+            let _ = std::fs::rename(old, &plots_dir);
+        }
+        let _ = std::fs::remove_dir_all(&new);
+        return Err(ReportError::Write { path: plots_dir, source });
+    }
+    md.persist(&report).map_err(|e| ReportError::Write { path: report.clone(), source: e.error })?;
+    if let Some(old) = old {
+        std::fs::remove_dir_all(&old).map_err(write_err(&old))?;
+    }
+    Ok(report)
+}
+
+fn starts_with_mark(path: &Path) -> Result<bool, ReportError> {
+    let mut head = Vec::with_capacity(REPORT_MARK.len());
+    std::fs::File::open(path)
+        .and_then(|f| f.take(REPORT_MARK.len() as u64).read_to_end(&mut head))
+        .map_err(|source| ReportError::Read { path: path.to_path_buf(), source })?;
+    Ok(head == REPORT_MARK.as_bytes())
+}
