@@ -233,6 +233,7 @@ fn figures_parse_and_have_one_element_per_datum() {
     assert_eq!(count_class(&read("run-03-multitask/matrix.svg"), "cell"), 3);
     let mt_curves = read("run-03-multitask/curves.svg");
     assert_eq!((count_class(&mt_curves, "curve"), count_class(&mt_curves, "held")), (1, 0));
+    assert!(mt_curves.contains(">all tasks (multitask)</text>"));
 
     let stage_svg = read("stages.svg");
     assert_eq!(count_class(&stage_svg, "bar"), 4);

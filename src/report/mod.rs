@@ -242,7 +242,20 @@ fn run_section(md: &mut String, files: &mut Vec<(PathBuf, String)>, index: usize
     let held: Vec<f64> =
         if run.is_multitask() { Vec::new() } else { (0..run.finished).map(|k| r.matrix[k][k]).collect() };
     let proxy = sel.source == SelectionSource::HeldoutNll;
-    files.push((dir.join("curves.svg"), plots::learning_curves(&sel.epochs, &sel.success, &sel.chosen, &held, proxy)));
+    let titles: Vec<String> = if run.is_multitask() {
+        vec!["all tasks (multitask)".to_string()]
+    } else {
+        (0..run.finished).map(|k| format!("task {k}")).collect()
+    };
+    let curves = plots::Curves {
+        epochs: &sel.epochs,
+        success: &sel.success,
+        chosen: &sel.chosen,
+        held_at: &held,
+        titles: &titles,
+        proxy,
+    };
+    files.push((dir.join("curves.svg"), plots::learning_curves(&curves)));
     let _ = writeln!(md, "### Learning curves (selection set)\n\n![learning curves]({})\n", link("curves.svg"));
 
     let names = r.submodules.as_deref().unwrap_or(&[]);

@@ -44,16 +44,33 @@ pub fn matrix_heatmap(matrix: &[Vec<f64>], multitask: bool) -> String {
     svg.finish()
 }
 
+/// The selection curves a run's figure shows.
+pub struct Curves<'a> {
+    pub epochs: &'a [u32],
+    /// One curve per panel.
+    pub success: &'a [Vec<f64>],
+    /// e* of every curve (index into `epochs`).
+    pub chosen: &'a [usize],
+    /// S_{K,K} (report set) per curve; empty for a multitask run.
+    pub held_at: &'a [f64],
+    /// Panel titles.
+    pub titles: &'a [String],
+    /// The values are exp(−NLL) proxies, not success rates.
+    pub proxy: bool,
+}
+
 /// One panel per task: the selection curve S_{K,K,e}, the chosen epoch e*_K (earliest
 /// best), and the held part: S_{K,K} on the report set from e*_K to the last epoch.
-pub fn learning_curves(epochs: &[u32], success: &[Vec<f64>], chosen: &[usize], held_at: &[f64], proxy: bool) -> String {
+pub fn learning_curves(c: &Curves) -> String {
+    let Curves { epochs, success, chosen, held_at, titles, proxy } = *c;
     let (pw, ph) = (210.0, 150.0);
     let (ml, mr, mt, mb) = (34.0, 10.0, 22.0, 28.0);
     let n = success.len().max(1);
     let ncol = n.min(4);
     let nrow = n.div_ceil(ncol);
     let legend = 36.0;
-    let mut svg = Svg::new(ncol as f64 * pw + 10.0, nrow as f64 * ph + legend);
+    // Wide enough for the legend.
+    let mut svg = Svg::new((ncol as f64 * pw + 10.0).max(560.0), nrow as f64 * ph + legend);
     let first = f64::from(epochs.first().copied().unwrap_or(0));
     let last = f64::from(epochs.last().copied().unwrap_or(1));
     let span = if last > first { last - first } else { 1.0 };
@@ -63,7 +80,8 @@ pub fn learning_curves(epochs: &[u32], success: &[Vec<f64>], chosen: &[usize], h
         let px = |e: usize| x0 + (f64::from(epochs.get(e).copied().unwrap_or(0)) - first) / span * w;
         let py = |v: f64| y0 + (1.0 - v) * h;
         svg.frame((x0, y0, w, h), FRAME);
-        svg.text((x0, oy + 14.0), FONT, Anchor::Start, "black", &format!("task {k}"));
+        let title = titles.get(k).cloned().unwrap_or_else(|| format!("task {k}"));
+        svg.text((x0, oy + 14.0), FONT, Anchor::Start, "black", &title);
         for t in [0.0, 0.5, 1.0] {
             svg.line((x0, py(t)), (x0 + w, py(t)), "#eeeeee", "grid");
             svg.text((x0 - 4.0, py(t) + 3.0), SMALL, Anchor::End, GREY, &format!("{t}"));
@@ -92,14 +110,16 @@ pub fn learning_curves(epochs: &[u32], success: &[Vec<f64>], chosen: &[usize], h
     let what = if proxy { "exp(−NLL) proxy on the selection set" } else { "selection-set success" };
     svg.line((10.0, ly - 4.0), (30.0, ly - 4.0), series(0), "legend");
     svg.text((34.0, ly), SMALL, Anchor::Start, "black", &format!("{what} per evaluated epoch; ● e* (earliest best)"));
-    svg.line((10.0, ly + 12.0), (30.0, ly + 12.0), series(1), "legend");
-    svg.text(
-        (34.0, ly + 16.0),
-        SMALL,
-        Anchor::Start,
-        "black",
-        "■ S(K, K) of the chosen checkpoint on the report set; dashed: the curve held there for e ≥ e*",
-    );
+    if !held_at.is_empty() {
+        svg.line((10.0, ly + 12.0), (30.0, ly + 12.0), series(1), "legend");
+        svg.text(
+            (34.0, ly + 16.0),
+            SMALL,
+            Anchor::Start,
+            "black",
+            "■ S(K, K) of the chosen checkpoint on the report set; dashed: the curve held there for e ≥ e*",
+        );
+    }
     svg.finish()
 }
 

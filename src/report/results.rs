@@ -345,8 +345,10 @@ fn check(r: &Results) -> Checked<usize> {
         }
     }
     if let Some(t) = &r.trajectory {
-        if t.task >= finished {
-            return bad("trajectory.task", format!("{} but {finished} tasks finished", t.task));
+        // A multitask run may record any task's episode; a lifelong run a finished task's.
+        let limit = if multitask { kappa } else { finished };
+        if t.task >= limit {
+            return bad("trajectory.task", format!("{} but the run has {limit} finished tasks", t.task));
         }
         let Some(first) = t.coefficients.first() else {
             return bad("trajectory.coefficients", "no steps");
