@@ -188,12 +188,15 @@ fn run_section(md: &mut String, files: &mut Vec<(PathBuf, String)>, index: usize
         let _ = writeln!(md, "- tasks: {}", r.tasks.len());
     }
     let epochs: Vec<String> = sel.epochs.iter().map(u32::to_string).collect();
+    let episodes = match sel.source {
+        SelectionSource::ClosedLoop => format!("{} episodes per task and evaluated epoch", sel.episodes),
+        SelectionSource::HeldoutNll => format!("no simulator episodes (`selection.episodes` = {})", sel.episodes),
+    };
     let _ = writeln!(
         md,
-        "- selection: {} (`{}`), {} episodes per task and evaluated epoch, epochs {}",
+        "- selection: {} (`{}`), {episodes}, epochs {}",
         sel.source.describe(),
         source_name(sel.source),
-        sel.episodes,
         epochs.join(", ")
     );
     if run.is_multitask() {
