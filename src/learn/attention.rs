@@ -53,7 +53,7 @@ impl BlockCausalAttention {
         let mask = block_causal_mask(l, self.tokens_per_step, x.dtype(), x.device())?; // (L, L)
         let att = softmax_last_dim(&scores.broadcast_add(&mask)?)?;
         let y = att.matmul(&v)?.transpose(1, 2)?.contiguous()?.reshape((b, l, dim))?; // (B, L, dim)
-        Ok(self.out.forward(&y)?)
+        self.out.forward(&y)
     }
 }
 

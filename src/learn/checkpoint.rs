@@ -131,7 +131,8 @@ pub fn build(cfg: &PolicyConfig, device: &Device) -> anyhow::Result<(VarMap, Pol
 pub fn read_pretrained_config(dir: &Path) -> anyhow::Result<PretrainedConfig> {
     let p = dir.join(crate::embed::CONFIG_FILE);
     let text = std::fs::read_to_string(&p).with_context(|| format!("{}: cannot read", p.display()))?;
-    let c: PretrainedConfig = serde_json::from_str(&text).with_context(|| format!("{}: not a policy config", p.display()))?;
+    let c: PretrainedConfig =
+        serde_json::from_str(&text).with_context(|| format!("{}: not a policy config", p.display()))?;
     if c.format != crate::embed::POLICY_FORMAT {
         bail!("{}: format is `{}`, expected `{}`", p.display(), c.format, crate::embed::POLICY_FORMAT);
     }
@@ -142,7 +143,8 @@ pub fn read_pretrained_config(dir: &Path) -> anyhow::Result<PretrainedConfig> {
 pub fn load_pretrained(dir: &Path, device: &Device) -> anyhow::Result<(PretrainedConfig, Loaded)> {
     let cfg = read_pretrained_config(dir)?;
     let w = dir.join(crate::embed::WEIGHTS_FILE);
-    let tensors = candle_core::safetensors::load(&w, device).with_context(|| format!("{}: cannot read", w.display()))?;
+    let tensors =
+        candle_core::safetensors::load(&w, device).with_context(|| format!("{}: cannot read", w.display()))?;
     let (varmap, policy) = build(&cfg.policy, device)?;
     load_varmap(&varmap, &tensors, &w)?;
     Ok((cfg, Loaded { varmap, policy, router: None }))
@@ -162,7 +164,8 @@ pub fn read_meta(dir: &Path) -> anyhow::Result<PolicyMeta> {
 pub fn load_lifelong(dir: &Path, device: &Device) -> anyhow::Result<(PolicyMeta, Loaded)> {
     let meta = read_meta(dir)?;
     let w = dir.join(POLICY_WEIGHTS);
-    let tensors = candle_core::safetensors::load(&w, device).with_context(|| format!("{}: cannot read", w.display()))?;
+    let tensors =
+        candle_core::safetensors::load(&w, device).with_context(|| format!("{}: cannot read", w.display()))?;
     let (varmap, mut policy) = build(&meta.policy, device)?;
     load_varmap(&varmap, &tensors, &w)?;
     let names: Vec<String> =

@@ -145,7 +145,10 @@ pub enum Source {
 fn f32_rows(path: &Path, arr: &crate::format::dtype::Array, key: &str, width: usize) -> Result<Vec<f32>> {
     let row: usize = arr.shape.iter().skip(1).product();
     if row != width {
-        return Err(DataError::File(path.into(), format!("`{key}` rows have {row} values, the policy expects {width}")));
+        return Err(DataError::File(
+            path.into(),
+            format!("`{key}` rows have {row} values, the policy expects {width}"),
+        ));
     }
     Ok(arr.to_f32())
 }
@@ -165,7 +168,9 @@ impl TaskData {
         let frame = (cam.shape.first().copied().unwrap_or(0), cam.shape.get(1).copied().unwrap_or(0));
         let convention = file.info().get("image_convention").cloned().unwrap_or_default();
         let cache = match (source, &spec.cache) {
-            (Source::Cache, Some(c)) => Some(CacheFile::open(c).map_err(|e| DataError::File(c.clone(), e.to_string()))?),
+            (Source::Cache, Some(c)) => {
+                Some(CacheFile::open(c).map_err(|e| DataError::File(c.clone(), e.to_string()))?)
+            }
             (Source::Cache, None) => return Err(perr("no embedding cache given for this task".into())),
             (Source::Frames, _) => None,
         };
@@ -215,7 +220,14 @@ impl TaskData {
         if episodes.is_empty() {
             return Err(perr("no non-empty episode".into()));
         }
-        Ok(TaskData { spec: spec.clone(), instruction: file.instruction().to_string(), text, episodes, frame, convention })
+        Ok(TaskData {
+            spec: spec.clone(),
+            instruction: file.instruction().to_string(),
+            text,
+            episodes,
+            frame,
+            convention,
+        })
     }
 
     pub fn steps(&self) -> usize {
@@ -319,44 +331,75 @@ pub fn cache_batch(
     })
 }
 
-/// A batch of raw frames for pretraining: per camera the (B·T, H, W, 3) frames of the
-/// windows, low-dim tensors and mask as in [`cache_batch`], and each sample's task.
+/// A batch of raw frames for pretraining, built from RUNS of consecutive windows so
+/// that overlapping windows share their frames: `frames` holds, per camera, each frame
+/// the batch needs once ((U, H, W, 3)), and `gather` (B·T) picks every window step's
+/// frame from them. Low-dim tensors and mask as in [`cache_batch`]; `tasks` per window.
 pub struct FrameBatch {
     pub frames: Vec<Vec<u8>>,
+    pub unique: usize,
+    pub gather: Vec<u32>,
     pub joint: Tensor,
     pub gripper: Tensor,
     pub actions: Tensor,
     pub mask: Tensor,
     pub tasks: Vec<usize>,
+    pub windows: usize,
+}
+
+/// Run anchors: window starts 0, run, 2·run, … of every episode.
+pub fn run_anchors(task: usize, data: &TaskData, run: usize) -> Vec<Sample> {
+    let mut out = Vec::new();
+    for (e, ep) in data.episodes.iter().enumerate() {
+        out.extend((0..ep.len).step_by(run.max(1)).map(|start| Sample { task, episode: e, start }));
+    }
+    out
 }
 
 pub fn frame_batch(
     tasks: &[TaskData],
-    picks: &[Sample],
+    anchors: &[Sample],
+    run: usize,
     cfg: &PolicyConfig,
     device: &Device,
 ) -> candle_core::Result<FrameBatch> {
-    let (b, t) = (picks.len(), cfg.context);
+    let t = cfg.context;
     let mut frames = vec![Vec::new(); cfg.cameras.len()];
-    let (mut joint, mut gripper, mut actions, mut mask) = (vec![], vec![], vec![], vec![]);
-    for s in picks {
-        let task = &tasks[s.task];
-        let ep = &task.episodes[s.episode];
+    let (mut joint, mut gripper, mut actions, mut mask, mut gather, mut which) =
+        (vec![], vec![], vec![], vec![], vec![], vec![]);
+    let mut unique = 0usize;
+    for a in anchors {
+        let task = &tasks[a.task];
+        let ep = &task.episodes[a.episode];
         let px = task.frame.0 * task.frame.1 * 3;
+        let last_start = (a.start + run).min(ep.len); // windows a.start..last_start
+        let first = a.start;
+        let end = (last_start - 1 + t).min(ep.len); // frames first..end
         for (c, f) in frames.iter_mut().enumerate() {
-            window_rows(&ep.frames[c], ep.len, px, s.start, t, f);
+            f.extend_from_slice(&ep.frames[c][first * px..end * px]);
         }
-        window_rows(&ep.joint, ep.len, cfg.joint_dim, s.start, t, &mut joint);
-        window_rows(&ep.gripper, ep.len, cfg.gripper_dim, s.start, t, &mut gripper);
-        window_rows(&ep.actions, ep.len, cfg.action_dim, s.start, t, &mut actions);
-        valid_mask(ep.len, s.start, t, &mut mask);
+        for s in first..last_start {
+            for i in 0..t {
+                gather.push((unique + (s + i).min(ep.len - 1) - first) as u32);
+            }
+            window_rows(&ep.joint, ep.len, cfg.joint_dim, s, t, &mut joint);
+            window_rows(&ep.gripper, ep.len, cfg.gripper_dim, s, t, &mut gripper);
+            window_rows(&ep.actions, ep.len, cfg.action_dim, s, t, &mut actions);
+            valid_mask(ep.len, s, t, &mut mask);
+            which.push(a.task);
+        }
+        unique += end - first;
     }
+    let b = which.len();
     Ok(FrameBatch {
         frames,
+        unique,
+        gather,
         joint: Tensor::from_vec(joint, (b, t, cfg.joint_dim), device)?,
         gripper: Tensor::from_vec(gripper, (b, t, cfg.gripper_dim), device)?,
         actions: Tensor::from_vec(actions, (b, t, cfg.action_dim), device)?,
         mask: Tensor::from_vec(mask, (b, t), device)?,
-        tasks: picks.iter().map(|s| s.task).collect(),
+        tasks: which,
+        windows: b,
     })
 }

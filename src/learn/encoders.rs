@@ -71,8 +71,10 @@ impl Encoders {
 /// for unseen words, then `<|startoftext|>` and `<|endoftext|>` LAST, so that the
 /// text tower's "largest id" end-of-text pooling finds it. Returns the vocabulary size.
 pub fn write_word_tokenizer(texts: &[String], path: &Path) -> anyhow::Result<usize> {
-    let mut words: Vec<String> =
-        texts.iter().flat_map(|t| t.to_lowercase().split_whitespace().map(str::to_string).collect::<Vec<_>>()).collect();
+    let mut words: Vec<String> = texts
+        .iter()
+        .flat_map(|t| t.to_lowercase().split_whitespace().map(str::to_string).collect::<Vec<_>>())
+        .collect();
     words.sort();
     words.dedup();
     let mut vocab = serde_json::Map::new();

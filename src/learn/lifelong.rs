@@ -26,7 +26,9 @@ use anyhow::{bail, Context};
 use candle_core::{DType, Device, Tensor, Var};
 use serde::{Deserialize, Serialize};
 
-use super::checkpoint::{load_lifelong, load_pretrained, read_pretrained_config, save_lifelong, Loaded, PolicyMeta, LIFELONG_FORMAT};
+use super::checkpoint::{
+    load_lifelong, load_pretrained, read_pretrained_config, save_lifelong, Loaded, PolicyMeta, LIFELONG_FORMAT,
+};
 use super::data::{cache_batch, samples, shuffle, Batch, Manifest, Sample, Source, TaskData};
 use super::ewc::Ewc;
 use super::policy::{Policy, SUBMODULES};
@@ -287,15 +289,15 @@ pub fn inference_coefficients(
 /// Closed-loop success of a checkpoint on tasks (ids, slots) of a split; also the
 /// coefficient trajectory when asked.
 fn closed_loop(
+    ctx: &Ctx,
     eval: &EvalConfig,
     ckpt: &Path,
     tasks: &[(usize, usize)],
     split: &str,
     episodes: usize,
-    seed: u64,
     record: bool,
-    log: &dyn Fn(String),
 ) -> anyhow::Result<(Vec<f64>, serde_json::Value)> {
+    let (seed, log) = (ctx.cfg.seed, ctx.log);
     let out = ckpt.join(format!("eval-{split}.json"));
     let ids: Vec<String> = tasks.iter().map(|t| t.0.to_string()).collect();
     let slots: Vec<String> = tasks.iter().map(|t| t.1.to_string()).collect();
@@ -517,7 +519,7 @@ fn learn_task(
     let (cfg, log, dev) = (ctx.cfg, ctx.log, &ctx.dev);
     let t0 = Instant::now();
     let method = cfg.method;
-    let seed = cfg.seed ^ ((slot as u64 + 1) * 0x9E37_79B9_7F4A_7C15);
+    let seed = cfg.seed ^ (slot as u64 + 1).wrapping_mul(0x9E37_79B9_7F4A_7C15);
     let task = &all[slot];
     log(format!("== task {slot} ({}): {}", task.spec.task_id, task.instruction));
     // 1. experts and router
@@ -572,30 +574,7 @@ fn learn_task(
     }
     // 3. trainable vars
     let mut vars: Vec<Var> = Vec::new();
-    let base_names: Vec<(String, Var)> = {
-        let data = st.varmap.data().lock().map_err(|_| anyhow::anyhow!("lock"))?;
-        let mut v: Vec<(String, Var)> = data.iter().map(|(k, v)| (k.clone(), v.clone())).collect();
-        v.sort_by(|a, b| a.0.cmp(&b.0));
-        v
-    };
-    let groups = method.base_groups();
-    let trained_base: Vec<(String, Var)> = base_names
-        .iter()
-        .filter(|(n, _)| {
-            let g = n.split('.').next().unwrap_or("");
-            let gi = match g {
-                "vision" => 0,
-                "text" => 1,
-                "state" => 2,
-                "fusion" => 3,
-                "temporal" => 4,
-                "head" => 5,
-                _ => usize::MAX,
-            };
-            groups.contains(&gi)
-        })
-        .cloned()
-        .collect();
+    let trained_base = named_base(&st, method.base_groups())?;
     vars.extend(trained_base.iter().map(|(_, v)| v.clone()));
     vars.extend(st.policy.expert_vars());
     if let Some(r) = &st.router {
@@ -617,7 +596,10 @@ fn learn_task(
     let mut best: Option<(f64, usize)> = None; // (score, epoch); higher is better
     let sel_eval = cfg.eval.clone().filter(|_| cfg.selection == Selection::ClosedLoop);
     let mut selection_log = Vec::new();
-    log(format!("  trainable parameters: {trainable}; experts per layer: {d}; {} windows, {per_epoch} batches/epoch", train.len()));
+    log(format!(
+        "  trainable parameters: {trainable}; experts per layer: {d}; {} windows, {per_epoch} batches/epoch",
+        train.len()
+    ));
     for epoch in 1..=cfg.epochs {
         let te = Instant::now();
         shuffle(&mut train, &mut rng);
@@ -631,7 +613,8 @@ fn learn_task(
                 }
             }
             let b = cache_batch(&refs, &picks, &slots, &st.policy.cfg, dev)?;
-            let (c, clean) = coefficients(method, st.router.as_ref(), &b, d, Some((&mut drop_rng, cfg.router_dropout)))?;
+            let (c, clean) =
+                coefficients(method, st.router.as_ref(), &b, d, Some((&mut drop_rng, cfg.router_dropout)))?;
             let out = st.policy.forward(&b.inputs, c.as_ref(), Some(&mut drop_rng))?;
             let mut loss = out.nll(&b.actions, &b.mask)?;
             sum += loss.to_scalar::<f32>()? as f64;
@@ -674,14 +657,13 @@ fn learn_task(
                     m.instructions = all[..=slot].iter().map(|t| t.instruction.clone()).collect();
                     save_lifelong(&dir, &m, &st)?;
                     let (rates, v) = closed_loop(
+                        ctx,
                         eval,
                         &dir,
                         &[(task.spec.task_id, slot)],
                         "selection",
                         eval.selection_episodes,
-                        cfg.seed,
                         false,
-                        log,
                     )?;
                     selection_log.push(serde_json::json!({"epoch": epoch, "result": v}));
                     rates[0]
@@ -751,7 +733,8 @@ fn learn_task(
         ));
     }
     if method == Method::Ewc {
-        ewc.consolidate(&trained_base, per_epoch)?;
+        // θ* from the chosen checkpoint's values (its vars, after a reload)
+        ewc.consolidate(&named_base(&st, method.base_groups())?, per_epoch)?;
     }
     ts.replay_bytes = replay_bytes;
     // what ER keeps: a fifth of every task's windows' raw steps (two 128² frames + low-dim)
@@ -776,7 +759,7 @@ fn learn_task(
     // 7. after the task: every task so far on the report set
     if let Some(eval) = &cfg.eval {
         let seen: Vec<(usize, usize)> = all[..=slot].iter().enumerate().map(|(k, t)| (t.spec.task_id, k)).collect();
-        let (_, v) = closed_loop(eval, &tmpdir, &seen, "report", eval.report_episodes, cfg.seed, method == Method::Dmpel, log)?;
+        let (_, v) = closed_loop(ctx, eval, &tmpdir, &seen, "report", eval.report_episodes, method == Method::Dmpel)?;
         let _ = v;
     }
     write_atomic(&tmpdir.join("state.json"), &serde_json::to_string_pretty(&ts)?)?;
@@ -790,6 +773,21 @@ fn learn_task(
         ts.wall_s
     ));
     Ok(st)
+}
+
+/// The base vars of the sub-modules in `groups`, sorted by name.
+fn named_base(st: &Loaded, groups: &[usize]) -> anyhow::Result<Vec<(String, Var)>> {
+    let data = st.varmap.data().lock().map_err(|_| anyhow::anyhow!("var map lock poisoned"))?;
+    let mut v: Vec<(String, Var)> = data
+        .iter()
+        .filter(|(n, _)| {
+            let g = n.split('.').next().unwrap_or("");
+            SUBMODULES.iter().position(|s| *s == g).is_some_and(|gi| groups.contains(&gi))
+        })
+        .map(|(k, v)| (k.clone(), v.clone()))
+        .collect();
+    v.sort_by(|a, b| a.0.cmp(&b.0));
+    Ok(v)
 }
 
 /// Coefficient replay: `epochs` passes over the buffer, ½‖R(r) − c_old‖² (summed over
@@ -866,7 +864,7 @@ fn multitask(ctx: &Ctx, all: &[TaskData], mut st: Loaded, meta: &mut PolicyMeta)
     ts.wall_s = t0.elapsed().as_secs_f64();
     if let Some(eval) = &cfg.eval {
         let seen: Vec<(usize, usize)> = all.iter().enumerate().map(|(k, t)| (t.spec.task_id, k)).collect();
-        closed_loop(eval, &tmpdir, &seen, "report", eval.report_episodes, cfg.seed, false, log)?;
+        closed_loop(ctx, eval, &tmpdir, &seen, "report", eval.report_episodes, false)?;
     }
     write_atomic(&tmpdir.join("state.json"), &serde_json::to_string_pretty(&ts)?)?;
     if dir.exists() {
@@ -887,7 +885,9 @@ fn write_results(ctx: &Ctx, all: &[TaskData], manifest: &Manifest) -> anyhow::Re
         let dir = task_dir(ctx.run, k);
         let Ok(text) = std::fs::read_to_string(dir.join("state.json")) else { continue };
         states.push(serde_json::from_str(&text)?);
-        reports.push(std::fs::read_to_string(dir.join("eval-report.json")).ok().and_then(|t| serde_json::from_str(&t).ok()));
+        reports.push(
+            std::fs::read_to_string(dir.join("eval-report.json")).ok().and_then(|t| serde_json::from_str(&t).ok()),
+        );
         selections.push(
             std::fs::read_to_string(dir.join("eval-selection.json")).ok().and_then(|t| serde_json::from_str(&t).ok()),
         );
@@ -910,10 +910,8 @@ fn write_results(ctx: &Ctx, all: &[TaskData], manifest: &Manifest) -> anyhow::Re
         "losses": states.iter().map(|s| s.losses.clone()).collect::<Vec<_>>(),
     });
     if cfg.method != Method::Multitask {
-        let chosen: Vec<usize> = states
-            .iter()
-            .map(|s| s.evaluated_epochs.iter().position(|&e| e == s.chosen_epoch).unwrap_or(0))
-            .collect();
+        let chosen: Vec<usize> =
+            states.iter().map(|s| s.evaluated_epochs.iter().position(|&e| e == s.chosen_epoch).unwrap_or(0)).collect();
         let epochs = states.first().map(|s| s.evaluated_epochs.clone()).unwrap_or_default();
         let mut sel = serde_json::json!({"source": cfg.selection.name(), "epochs": epochs, "chosen": chosen});
         match cfg.selection {

@@ -103,7 +103,8 @@ impl ExpertLibrary {
             Some(b) => Some(Var::from_tensor(&b.copy()?)?),
             None => None,
         };
-        self.newest = Some(TrainableExpert { a: Var::from_tensor(&e.a.copy()?)?, b: Var::from_tensor(&e.b.copy()?)?, bias });
+        self.newest =
+            Some(TrainableExpert { a: Var::from_tensor(&e.a.copy()?)?, b: Var::from_tensor(&e.b.copy()?)?, bias });
         Ok(())
     }
 

@@ -274,11 +274,8 @@ impl Policy {
             LoraLinear::new(vb, c, true)
         };
         let vv = vb.pp("vision");
-        let vision = cfg
-            .cameras
-            .iter()
-            .map(|c| lora(vv.pp(camera_name(c)), cfg.image_dim, e))
-            .collect::<Result<Vec<_>>>()?;
+        let vision =
+            cfg.cameras.iter().map(|c| lora(vv.pp(camera_name(c)), cfg.image_dim, e)).collect::<Result<Vec<_>>>()?;
         let text = lora(vb.pp("text").pp("proj"), cfg.text_dim, cfg.text_dim)?;
         let joint = lora(vb.pp("state").pp("joint"), cfg.joint_dim, e)?;
         let gripper = lora(vb.pp("state").pp("gripper"), cfg.gripper_dim, e)?;
@@ -317,11 +314,7 @@ impl Policy {
         let ln_f = ln(tv.pp("ln_f"))?;
         let hv = vb.pp("head");
         let (h, k, a) = (cfg.head_hidden, cfg.modes, cfg.action_dim);
-        let head = vec![
-            lora(hv.pp("l1"), e, h)?,
-            lora(hv.pp("l2"), h, h)?,
-            lora(hv.pp("out"), h, 2 * k * a + k)?,
-        ];
+        let head = vec![lora(hv.pp("l1"), e, h)?, lora(hv.pp("l2"), h, h)?, lora(hv.pp("out"), h, 2 * k * a + k)?];
         let device = pos.device().clone();
         Ok(Policy { cfg, vision, text, joint, gripper, film, pos, kinds, layers, ln_f, head, device })
     }
@@ -332,7 +325,8 @@ impl Policy {
 
     /// Every adapted layer, by sub-module, with its checkpoint name.
     pub fn groups(&self) -> Vec<GroupLayers<'_>> {
-        let mut g: Vec<GroupLayers> = (0..SUBMODULES.len()).map(|group| GroupLayers { group, layers: vec![] }).collect();
+        let mut g: Vec<GroupLayers> =
+            (0..SUBMODULES.len()).map(|group| GroupLayers { group, layers: vec![] }).collect();
         for (c, l) in self.cfg.cameras.iter().zip(&self.vision) {
             g[VISION].layers.push((format!("vision.{}", camera_name(c)), l));
         }
@@ -418,15 +412,15 @@ impl Policy {
         }
         let d = self.experts();
         let groups: Vec<Tensor> = match c {
-            Some(c) if d > 0 => (0..SUBMODULES.len()).map(|g| c.narrow(1, g * d, d)).collect::<candle_core::Result<_>>()?,
+            Some(c) if d > 0 => {
+                (0..SUBMODULES.len()).map(|g| c.narrow(1, g * d, d)).collect::<candle_core::Result<_>>()?
+            }
             _ => vec![Tensor::zeros((b, 1), DType::F32, &self.device)?; SUBMODULES.len()],
         };
         let e = cfg.embed;
         let text = self.text.forward(&x.text, &groups[TEXT])?; // (B, text_dim)
-        let mut tokens = vec![
-            self.joint.forward(&x.joint, &groups[STATE])?,
-            self.gripper.forward(&x.gripper, &groups[STATE])?,
-        ];
+        let mut tokens =
+            vec![self.joint.forward(&x.joint, &groups[STATE])?, self.gripper.forward(&x.gripper, &groups[STATE])?];
         for (l, im) in self.vision.iter().zip(&x.images) {
             tokens.push(l.forward(im, &groups[VISION])?);
         }
@@ -439,7 +433,8 @@ impl Policy {
         for layer in &self.layers {
             let a = layer.attn.forward(&layer_norm(&h, &layer.ln1.0, &layer.ln1.1, 1e-5)?, &groups[TEMPORAL])?;
             h = (h + drop(&a, cfg.dropout, dropout.as_deref_mut())?)?;
-            let m = layer.fc2.forward(&gelu(&layer.fc1.forward(&layer_norm(&h, &layer.ln2.0, &layer.ln2.1, 1e-5)?)?)?)?;
+            let m =
+                layer.fc2.forward(&gelu(&layer.fc1.forward(&layer_norm(&h, &layer.ln2.0, &layer.ln2.1, 1e-5)?)?)?)?;
             h = (h + drop(&m, cfg.dropout, dropout.as_deref_mut())?)?;
         }
         let h = layer_norm(&h, &self.ln_f.0, &self.ln_f.1, 1e-5)?;

@@ -13,7 +13,7 @@ use candle_core::{DType, Device, Tensor};
 use candle_nn::VarBuilder;
 
 use super::checkpoint::{save_pretrained, varmap_tensors, PretrainedConfig};
-use super::data::{frame_batch, samples, shuffle, Manifest, Source, TaskData};
+use super::data::{frame_batch, run_anchors, shuffle, Manifest, Source, TaskData};
 use super::encoders::{write_word_tokenizer, Encoders};
 use super::policy::{init_vars, Inputs, Policy, PolicyConfig};
 use super::rng::SplitMix64;
@@ -69,7 +69,12 @@ pub fn pretrain(opts: &PretrainOptions, log: &dyn Fn(String)) -> anyhow::Result<
     let frame = tasks[0].frame;
     let convention = tasks[0].convention.clone();
     if let Some(t) = tasks.iter().find(|t| t.frame != frame || t.convention != convention) {
-        bail!("{}: frames are {:?} {}, the first task's are {frame:?} {convention}", t.spec.prepared.display(), t.frame, t.convention);
+        bail!(
+            "{}: frames are {:?} {}, the first task's are {frame:?} {convention}",
+            t.spec.prepared.display(),
+            t.frame,
+            t.convention
+        );
     }
     let steps: usize = tasks.iter().map(|t| t.steps()).sum();
     log(format!("pretrain: {} tasks, {} steps loaded in {:.1}s", tasks.len(), steps, t0.elapsed().as_secs_f64()));
@@ -92,7 +97,8 @@ pub fn pretrain(opts: &PretrainOptions, log: &dyn Fn(String)) -> anyhow::Result<
             let data = varmap.data().lock().map_err(|_| anyhow::anyhow!("lock"))?;
             for (name, var) in data.iter() {
                 if let Some(rest) = name.strip_prefix("encoders.clip.") {
-                    let t = clip.get(rest).with_context(|| format!("{}: no tensor `{rest}`", files.weights.display()))?;
+                    let t =
+                        clip.get(rest).with_context(|| format!("{}: no tensor `{rest}`", files.weights.display()))?;
                     var.set(&t.to_dtype(DType::F32)?.reshape(var.shape())?)?;
                 }
             }
@@ -120,17 +126,20 @@ pub fn pretrain(opts: &PretrainOptions, log: &dyn Fn(String)) -> anyhow::Result<
     let mut policy = Policy::new(cfg.clone(), vb.clone())?;
     policy.set_base_trainable(&[0, 1, 2, 3, 4, 5]);
 
-    let mut all: Vec<_> = tasks.iter().enumerate().flat_map(|(i, t)| samples(i, t, None)).collect();
-    let per_epoch = all.len().div_ceil(opts.batch);
+    // Batches of RUN consecutive windows: a run of 8 windows needs 8 + T − 1 frames, not 8·T.
+    const RUN: usize = 8;
+    let mut all: Vec<_> = tasks.iter().enumerate().flat_map(|(i, t)| run_anchors(i, t, RUN)).collect();
+    let per_batch = (opts.batch / RUN).max(1);
+    let per_epoch = all.len().div_ceil(per_batch);
     let vars = varmap.all_vars();
     let mut trainer = Trainer::new(vars, opts.optim.clone(), per_epoch * opts.epochs)?;
     log(format!(
-        "pretrain: preset {}, {} trainable parameters, {} windows, {} batches of {} per epoch",
+        "pretrain: preset {}, {} trainable parameters, {} windows, {} batches of {} runs of {RUN} windows per epoch",
         cfg.preset,
         trainer.parameters(),
-        all.len(),
+        tasks.iter().map(|t| t.steps()).sum::<usize>(),
         per_epoch,
-        opts.batch
+        per_batch
     ));
     let mut rng = SplitMix64::new(opts.seed ^ 0x5052_4554);
     let mut drop_rng = SplitMix64::new(opts.seed ^ 0x4452_4f50);
@@ -139,13 +148,14 @@ pub fn pretrain(opts: &PretrainOptions, log: &dyn Fn(String)) -> anyhow::Result<
         let te = Instant::now();
         shuffle(&mut all, &mut rng);
         let mut sum = 0.0;
-        for chunk in all.chunks(opts.batch) {
-            let fb = frame_batch(&tasks, chunk, &cfg, dev)?;
-            let (b, t) = (chunk.len(), cfg.context);
+        for chunk in all.chunks(per_batch) {
+            let fb = frame_batch(&tasks, chunk, RUN, &cfg, dev)?;
+            let (b, t) = (fb.windows, cfg.context);
+            let gather = Tensor::from_vec(fb.gather.clone(), b * t, dev)?;
             let images = fb
                 .frames
                 .iter()
-                .map(|f| Ok(enc.embed_frames(f, dev)?.reshape((b, t, cfg.image_dim))?))
+                .map(|f| Ok(enc.embed_frames(f, dev)?.index_select(&gather, 0)?.reshape((b, t, cfg.image_dim))?))
                 .collect::<anyhow::Result<Vec<_>>>()?;
             let texts = enc.embed_texts(&instructions.iter().map(String::as_str).collect::<Vec<_>>())?; // (tasks, P)
             let idx = Tensor::from_vec(fb.tasks.iter().map(|&i| i as u32).collect::<Vec<_>>(), b, dev)?;

@@ -86,7 +86,10 @@ impl PolicyRuntime {
             };
             (meta, loaded)
         } else {
-            bail!("{}: neither a lifelong checkpoint ({POLICY_JSON}) nor a pretrained one (config.json)", checkpoint_dir.display());
+            bail!(
+                "{}: neither a lifelong checkpoint ({POLICY_JSON}) nor a pretrained one (config.json)",
+                checkpoint_dir.display()
+            );
         };
         let files = crate::embed::locate(Some(&meta.encoder))
             .with_context(|| format!("the encoders of {}", checkpoint_dir.display()))?;
@@ -177,7 +180,13 @@ impl PolicyRuntime {
             bail!("this policy has {} cameras; the runtime feeds two", cfg.cameras.len());
         }
         if joint.len() != cfg.joint_dim || gripper.len() != cfg.gripper_dim {
-            bail!("joint has {} values, gripper {}; expected {} and {}", joint.len(), gripper.len(), cfg.joint_dim, cfg.gripper_dim);
+            bail!(
+                "joint has {} values, gripper {}; expected {} and {}",
+                joint.len(),
+                gripper.len(),
+                cfg.joint_dim,
+                cfg.gripper_dim
+            );
         }
         let images = vec![self.embed(agentview, height, width)?, self.embed(eye_in_hand, height, width)?];
         self.history.push_back(Step { images, joint: joint.to_vec(), gripper: gripper.to_vec() });
@@ -186,7 +195,8 @@ impl PolicyRuntime {
         }
         let t = self.history.len();
         let dev = &self.opts.device;
-        let cat = |f: &dyn Fn(&Step) -> &[f32]| -> Vec<f32> { self.history.iter().flat_map(|s| f(s).to_vec()).collect() };
+        let cat =
+            |f: &dyn Fn(&Step) -> &[f32]| -> Vec<f32> { self.history.iter().flat_map(|s| f(s).to_vec()).collect() };
         let images = (0..cfg.cameras.len())
             .map(|c| Tensor::from_vec(cat(&|s: &Step| &s.images[c]), (1, t, cfg.image_dim), dev))
             .collect::<candle_core::Result<Vec<_>>>()?;
@@ -196,7 +206,7 @@ impl PolicyRuntime {
             joint: Tensor::from_vec(cat(&|s: &Step| &s.joint), (1, t, cfg.joint_dim), dev)?,
             gripper: Tensor::from_vec(cat(&|s: &Step| &s.gripper), (1, t, cfg.gripper_dim), dev)?,
         };
-        if self.steps % self.opts.t_syn == 0 || self.coefficients.is_none() {
+        if self.steps.is_multiple_of(self.opts.t_syn) || self.coefficients.is_none() {
             let mask = Tensor::ones((1, t), candle_core::DType::F32, dev)?;
             let r = inputs.router_input(&mask)?;
             self.coefficients =

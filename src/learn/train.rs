@@ -54,7 +54,8 @@ impl Trainer {
     /// Backward, clip, step. Returns the gradient norm before clipping.
     pub fn step(&mut self, loss: &Tensor) -> candle_core::Result<f64> {
         let mut grads = loss.backward()?;
-        let norm = clip_grad_norm(&mut grads, &self.vars, self.cfg.clip).map_err(|e| candle_core::Error::Msg(e.to_string()))?;
+        let norm = clip_grad_norm(&mut grads, &self.vars, self.cfg.clip)
+            .map_err(|e| candle_core::Error::Msg(e.to_string()))?;
         self.opt.set_learning_rate(self.cfg.schedule.lr_at(self.step, self.total, self.cfg.lr));
         if norm.is_finite() {
             self.opt.step(&grads)?;
@@ -63,4 +64,3 @@ impl Trainer {
         Ok(norm)
     }
 }
-

@@ -88,7 +88,13 @@ impl OptimArgs {
             "one-cycle" => Schedule::one_cycle(),
             s => return Err(UsageError(format!("--schedule `{s}`: expected cosine or one-cycle")).into()),
         };
-        Ok(OptimConfig { lr: self.lr, weight_decay: self.weight_decay, clip: self.grad_clip, schedule, ..Default::default() })
+        Ok(OptimConfig {
+            lr: self.lr,
+            weight_decay: self.weight_decay,
+            clip: self.grad_clip,
+            schedule,
+            ..Default::default()
+        })
     }
 }
 
@@ -258,8 +264,7 @@ fn lifelong_cmd(a: LifelongArgs) -> anyhow::Result<PathBuf> {
 }
 
 fn report_cmd(a: ReportArgs) -> anyhow::Result<PathBuf> {
-    let _ = (&a.runs, &a.stages, &a.out);
-    anyhow::bail!("TEMP-MERGE: report not merged yet")
+    Ok(dmpel::report::write_report(&a.runs, a.stages.as_deref(), &a.out)?)
 }
 
 #[cfg(test)]
@@ -272,6 +277,12 @@ mod tests {
 }
 
 fn main() -> ExitCode {
+    // candle's CPU thread pool spins on barriers between small ops; with two cores (and
+    // the simulator's workers beside it) one thread is several times faster for these
+    // model sizes (benches/learn.rs). An explicit CANDLE_NUM_THREADS wins.
+    if std::env::var_os("CANDLE_NUM_THREADS").is_none() {
+        std::env::set_var("CANDLE_NUM_THREADS", "1");
+    }
     let cli = Cli::parse();
     let out = match cli.command {
         Command::Pretrain(a) => pretrain_cmd(a),

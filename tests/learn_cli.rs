@@ -1,0 +1,269 @@
+//! `dmpel-learn` end to end on generated LIBERO-layout data: convert → pretrain (cpu
+//! preset, encoders from scratch) → cache-embeddings → lifelong with every method.
+//! Checks what METHOD.md promises: frozen weights and older experts bit-identical after a
+//! task, new A's orthogonal to older ones, the replay loss pulling the router back,
+//! `--resume` ending where an uninterrupted run ends, baselines training only what they
+//! should.
+
+mod common;
+
+use std::collections::HashMap;
+use std::path::{Path, PathBuf};
+use std::process::Command;
+use std::sync::OnceLock;
+
+use candle_core::{Device, Tensor};
+use common::{libero_fixture, A};
+use dmpel::format::dtype::{Array, DType};
+use dmpel::learn::checkpoint::load_lifelong;
+use dmpel::learn::replay::ReplayBuffer;
+
+const TASKS: [&str; 3] = [
+    "pick up the ketchup and place it in the basket",
+    "pick up the milk and place it in the basket",
+    "put the bowl on the plate",
+];
+
+fn learn_bin() -> PathBuf {
+    PathBuf::from(env!("CARGO_BIN_EXE_dmpel-learn"))
+}
+
+fn learn(args: &[&str]) -> std::process::Output {
+    Command::new(learn_bin()).args(args).env("HDF5_USE_FILE_LOCKING", "FALSE").output().expect("run dmpel-learn")
+}
+
+fn ok(o: &std::process::Output, what: &str) {
+    assert!(o.status.success(), "{what} failed: {}\n{}", common::stderr(o), common::stdout(o));
+}
+
+fn s(p: &Path) -> &str {
+    p.to_str().expect("utf-8 path")
+}
+
+/// Three tasks (distinct instructions, actions and images), converted, a pretrained
+/// policy, and caches: built once for every test of this file.
+struct Setup {
+    root: PathBuf,
+    manifest: PathBuf,
+    pretrained: PathBuf,
+}
+
+fn setup() -> &'static Setup {
+    static SETUP: OnceLock<Setup> = OnceLock::new();
+    SETUP.get_or_init(|| {
+        let root = tempfile::tempdir().expect("tempdir").keep();
+        let demos = root.join("demos");
+        let prepared = root.join("prepared");
+        std::fs::create_dir_all(&demos).expect("mkdir");
+        let mut tasks = Vec::new();
+        for (k, instruction) in TASKS.iter().enumerate() {
+            let mut f = libero_fixture(3, 16, 32);
+            for (name, a) in &mut f.data_attrs {
+                if name == "problem_info" {
+                    *a = A::Str(format!(
+                        r#"{{"problem_name": "libero_tabletop_manipulation", "domain_name": "robosuite", "language_instruction": "{instruction}"}}"#
+                    ));
+                }
+            }
+            for d in &mut f.demos {
+                for (name, arr) in &mut d.arrays {
+                    if name == "actions" {
+                        // task-specific actions in (-1, 1): a constant per task plus small noise
+                        let v: Vec<f64> = bytemuck::pod_collect_to_vec(&arr.data);
+                        let v: Vec<f64> = v.iter().map(|x| (0.6 * (k as f64 - 1.0) + 0.1 * x).tanh()).collect();
+                        *arr = Array::new(DType::Float64, arr.shape.clone(), bytemuck::cast_slice(&v).to_vec());
+                    }
+                    if name.ends_with("_rgb") {
+                        arr.data.iter_mut().for_each(|b| *b = b.wrapping_add(60 * k as u8));
+                    }
+                }
+            }
+            let stem = format!("task_{k}_demo");
+            f.write(&demos.join(format!("{stem}.hdf5")));
+            tasks.push(serde_json::json!({"task_id": k, "name": format!("task_{k}"),
+                "prepared": format!("prepared/{stem}.mcap"), "cache": format!("caches/{stem}.clip.mcap")}));
+        }
+        let o = common::run(&["convert", s(&demos), "-o", s(&prepared)]);
+        ok(&o, "convert");
+        let manifest = root.join("suite.json");
+        let m = serde_json::json!({"format": "dmpel.suite", "suite": "libero_object", "tasks": tasks});
+        std::fs::write(&manifest, serde_json::to_string_pretty(&m).expect("json")).expect("write manifest");
+        let pretrained = root.join("pretrained");
+        let o = learn(&["pretrain", "--manifest", s(&manifest), "--epochs", "1", "--lr", "1e-3", "-o", s(&pretrained)]);
+        ok(&o, "pretrain");
+        let caches = root.join("caches");
+        let o = common::run(&["cache-embeddings", "--weights", s(&pretrained), "--cache-dir", s(&caches), s(&prepared)]);
+        ok(&o, "cache-embeddings");
+        Setup { root, manifest, pretrained }
+    })
+}
+
+fn lifelong(method: &str, out: &Path, extra: &[&str]) -> std::process::Output {
+    let st = setup();
+    let mut args = vec![
+        "lifelong",
+        "--method",
+        method,
+        "--manifest",
+        s(&st.manifest),
+        "--pretrained",
+        s(&st.pretrained),
+        "--epochs",
+        "2",
+        "--lr",
+        "3e-3",
+        "--batch",
+        "16",
+        "-o",
+        s(out),
+    ];
+    args.extend_from_slice(extra);
+    learn(&args)
+}
+
+fn tensors(dir: &Path, file: &str) -> HashMap<String, Tensor> {
+    candle_core::safetensors::load(dir.join(file), &Device::Cpu).expect("read safetensors")
+}
+
+fn same(a: &Tensor, b: &Tensor) -> bool {
+    let a: Vec<f32> = a.flatten_all().and_then(|t| t.to_vec1()).expect("values");
+    let b: Vec<f32> = b.flatten_all().and_then(|t| t.to_vec1()).expect("values");
+    a.len() == b.len() && a.iter().zip(&b).all(|(x, y)| x.to_bits() == y.to_bits())
+}
+
+fn flat(t: &Tensor) -> Vec<f64> {
+    t.flatten_all().and_then(|t| t.to_dtype(candle_core::DType::F64)).and_then(|t| t.to_vec1()).expect("values")
+}
+
+#[test]
+fn dmpel_freezes_base_and_old_experts_and_adds_orthogonal_ones() {
+    let st = setup();
+    let run = st.root.join("run-dmpel");
+    let o = lifelong("dmpel", &run, &["--replay-ratio", "0.5"]);
+    ok(&o, "lifelong dmpel");
+    assert_eq!(common::stdout(&o).trim().lines().last(), Some(s(&run.join("results.json"))));
+    let pre = tensors(&st.pretrained, "model.safetensors");
+    let t0 = tensors(&run.join("task-00"), "policy.safetensors");
+    let t2 = tensors(&run.join("task-02"), "policy.safetensors");
+    // every base weight of the policy is the pretrained one, bit for bit
+    let mut base = 0;
+    for (name, t) in &t2 {
+        if name.contains(".experts.") || name.starts_with("router.") {
+            continue;
+        }
+        assert!(same(t, &pre[name]), "{name} changed");
+        base += 1;
+    }
+    assert!(base > 20, "only {base} base tensors");
+    // expert 0 after task 2 is expert 0 after task 0, bit for bit
+    let mut layers = 0;
+    for name in t0.keys().filter(|n| n.contains(".experts.0.")) {
+        assert!(same(&t0[name], &t2[name]), "{name} changed after its task");
+        layers += usize::from(name.ends_with(".a"));
+    }
+    // a new expert's A (at creation) is orthogonal to every existing one, unit norm
+    let (_, mut loaded) = load_lifelong(&run.join("task-02"), &Device::Cpu).expect("load");
+    loaded.policy.add_experts(99).expect("add experts");
+    let dot = |x: &[f64], y: &[f64]| x.iter().zip(y).map(|(a, b)| a * b).sum::<f64>();
+    for (_, l) in loaded.policy.lora_layers_mut() {
+        let new = flat(l.library.newest().expect("newest").a.as_tensor());
+        assert!((dot(&new, &new) - 1.0).abs() < 1e-4, "A_3 not unit norm");
+        for old in l.library.frozen() {
+            assert!(dot(&flat(&old.a), &new).abs() < 1e-5, "A_3 not orthogonal to an older A");
+        }
+        assert_eq!(l.library.frozen().len(), 3);
+    }
+    assert!(layers >= 10, "{layers} adapted layers");
+    // the replay buffers and results
+    let b0 = ReplayBuffer::read(run.join("task-00").join("replay.mcap")).expect("replay");
+    assert!(!b0.is_empty());
+    let res: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(run.join("results.json")).expect("results")).expect("json");
+    assert_eq!(res["method"], "dmpel");
+    assert_eq!(res["experts"][2][0], 3);
+    assert_eq!(res["selection"]["source"], "heldout-nll");
+    assert_eq!(std::fs::read_to_string(run.join("last")).expect("last").trim(), "task-02");
+    // an existing run is never overwritten unless asked
+    let again = lifelong("dmpel", &run, &[]);
+    assert!(!again.status.success());
+    assert!(common::stderr(&again).contains("already exists"), "{}", common::stderr(&again));
+}
+
+/// ½‖R(r) − c‖² of the final router on task 0's stored samples.
+fn drift(run: &Path) -> f64 {
+    let (meta, loaded) = load_lifelong(&run.join("task-02"), &Device::Cpu).expect("load");
+    let b0 = ReplayBuffer::read(run.join("task-00").join("replay.mcap")).expect("replay");
+    let (r, c) = b0.tensors(meta.experts, &Device::Cpu).expect("tensors");
+    let router = loaded.router.expect("router");
+    let pred = router.forward(&r, None).expect("router");
+    let d = (pred - c).and_then(|d| d.sqr()).and_then(|d| d.sum(1)).and_then(|d| d.mean_all()).expect("drift");
+    0.5 * d.to_scalar::<f32>().expect("scalar") as f64
+}
+
+#[test]
+fn coefficient_replay_keeps_the_router_on_old_tasks() {
+    let st = setup();
+    let with = st.root.join("run-replay");
+    let without = st.root.join("run-noreplay");
+    ok(&lifelong("dmpel", &with, &["--replay-ratio", "1", "--replay-epochs", "10"]), "with replay");
+    ok(&lifelong("dmpel", &without, &["--replay-ratio", "1", "--replay-epochs", "0"]), "without replay");
+    let (dw, dn) = (drift(&with), drift(&without));
+    assert!(dw < 0.5 * dn, "replay should pull the router back: drift {dw} with replay, {dn} without");
+}
+
+#[test]
+fn resume_ends_where_an_uninterrupted_run_ends() {
+    let st = setup();
+    let full = st.root.join("run-full");
+    let part = st.root.join("run-part");
+    ok(&lifelong("dmpel", &full, &[]), "full");
+    ok(&lifelong("dmpel", &part, &["--stop-after", "1"]), "first task");
+    assert!(!part.join("task-01").exists());
+    ok(&lifelong("dmpel", &part, &["--resume"]), "resume");
+    let a = tensors(&full.join("task-02"), "policy.safetensors");
+    let b = tensors(&part.join("task-02"), "policy.safetensors");
+    assert_eq!(a.len(), b.len());
+    for (name, t) in &a {
+        assert!(same(t, &b[name]), "{name} differs after resume");
+    }
+    // a resume with other settings is refused
+    let o = lifelong("dmpel", &part, &["--resume", "--top-k", "2"]);
+    assert!(!o.status.success());
+    assert!(common::stderr(&o).contains("other settings"), "{}", common::stderr(&o));
+}
+
+#[test]
+fn baselines_train_only_what_they_should() {
+    let st = setup();
+    let pre = tensors(&st.pretrained, "model.safetensors");
+    for method in ["seqft-full", "seqft-frozen", "seqft-lora", "er", "ewc", "tail", "multitask"] {
+        let run = st.root.join(format!("run-{method}"));
+        let o = lifelong(method, &run, &[]);
+        ok(&o, method);
+        // multitask writes one checkpoint, under the last task's folder
+        let t = tensors(&run.join("task-02"), "policy.safetensors");
+        let changed = |prefix: &str| {
+            t.iter().filter(|(n, _)| n.starts_with(prefix) && !n.contains(".experts.")).any(|(n, v)| !same(v, &pre[n]))
+        };
+        let experts = t.keys().filter(|n| n.contains(".experts.") && n.ends_with(".a")).count();
+        match method {
+            "seqft-full" | "er" | "ewc" | "multitask" => {
+                assert!(changed("vision.") && changed("head.") && changed("temporal."), "{method}: base not trained");
+                assert_eq!(experts, 0, "{method} has experts");
+            }
+            "seqft-frozen" => {
+                assert!(!changed("vision.") && !changed("text."), "{method}: frozen features changed");
+                assert!(changed("head.") && changed("state."), "{method}: head/state not trained");
+            }
+            "seqft-lora" | "tail" => {
+                assert!(!changed("vision.") && !changed("head.") && !changed("temporal."), "{method}: base changed");
+                let per_layer = t.keys().filter(|n| n.starts_with("head.l1.experts.") && n.ends_with(".a")).count();
+                assert_eq!(per_layer, if method == "tail" { 3 } else { 1 }, "{method}: experts per layer");
+            }
+            _ => unreachable!(),
+        }
+        if method == "ewc" {
+            assert!(run.join("task-02").join("ewc.safetensors").is_file());
+        }
+    }
+}
