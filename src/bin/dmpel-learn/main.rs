@@ -267,15 +267,6 @@ fn report_cmd(a: ReportArgs) -> anyhow::Result<PathBuf> {
     Ok(dmpel::report::write_report(&a.runs, a.stages.as_deref(), &a.out)?)
 }
 
-#[cfg(test)]
-mod tests {
-    #[test]
-    fn cli_is_consistent() {
-        use clap::CommandFactory;
-        super::Cli::command().debug_assert();
-    }
-}
-
 fn main() -> ExitCode {
     // candle's CPU thread pool spins on barriers between small ops; with two cores (and
     // the simulator's workers beside it) one thread is several times faster for these
@@ -302,5 +293,14 @@ fn main() -> ExitCode {
                 ExitCode::FAILURE
             }
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    #[test]
+    fn cli_is_consistent() {
+        use clap::CommandFactory;
+        super::Cli::command().debug_assert();
     }
 }
