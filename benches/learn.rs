@@ -69,6 +69,7 @@ fn main() -> anyhow::Result<()> {
             images: (0..2)
                 .map(|_| Tensor::randn(0f32, 1.0, (batch, t, cfg.image_dim), &dev))
                 .collect::<Result<_, _>>()?,
+            taps: None,
             text: Tensor::randn(0f32, 1.0, (batch, cfg.text_dim), &dev)?,
             joint: Tensor::randn(0f32, 1.0, (batch, t, 7), &dev)?,
             gripper: Tensor::randn(0f32, 1.0, (batch, t, 2), &dev)?,

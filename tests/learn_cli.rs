@@ -267,3 +267,78 @@ fn baselines_train_only_what_they_should() {
         }
     }
 }
+
+#[test]
+fn tap_path_reproduces_cached_embeddings_and_trains_experts_in_clip_blocks() {
+    let st = setup();
+    let caches = st.root.join("caches-tap");
+    let o = common::run(&[
+        "cache-embeddings",
+        "--weights",
+        s(&st.pretrained),
+        "--tap-block",
+        "1",
+        "--dtype",
+        "f32",
+        "--cache-dir",
+        s(&caches),
+        s(&st.root.join("prepared")),
+    ]);
+    ok(&o, "cache-embeddings --tap-block 1");
+    // with no experts, blocks 1.. on the tapped tokens give the cached pooled embedding
+    let (_, loaded) = dmpel::learn::checkpoint::load_pretrained(&st.pretrained, &Device::Cpu, Some(1)).expect("load");
+    let tap = loaded.policy.tap.as_ref().expect("tap blocks");
+    let cache = dmpel::embed::cache::CacheFile::open(caches.join("task_0_demo.clip.mcap")).expect("cache");
+    let (ts, tv) = cache.read(0, "/tap/obs/agentview_rgb").expect("tap channel");
+    let (es, ev) = cache.read(0, "/embed/obs/agentview_rgb").expect("embed channel");
+    let tokens = Tensor::from_vec(tv, (ts[0], ts[1], ts[2]), &Device::Cpu).expect("tensor");
+    let none = Tensor::zeros((ts[0], 1), candle_core::DType::F32, &Device::Cpu).expect("zeros");
+    let pooled: Vec<f32> = tap.forward(&tokens, &none).and_then(|p| Ok(p.flatten_all()?.to_vec1()?)).expect("forward");
+    assert_eq!(pooled.len(), es[0] * es[1]);
+    let worst = pooled.iter().zip(&ev).map(|(a, b)| (a - b).abs()).fold(0f32, f32::max);
+    assert!(worst < 1e-4, "tap blocks differ from the cache by {worst}");
+    // lifelong on the tap path: experts in the CLIP blocks' q and v, base frozen
+    let manifest = st.root.join("suite-tap.json");
+    let text = std::fs::read_to_string(&st.manifest).expect("manifest").replace("caches/", "caches-tap/");
+    std::fs::write(&manifest, text).expect("write manifest");
+    let run = st.root.join("run-tap");
+    let o = learn(&[
+        "lifelong",
+        "--manifest",
+        s(&manifest),
+        "--pretrained",
+        s(&st.pretrained),
+        "--tap-block",
+        "1",
+        "--epochs",
+        "1",
+        "--lr",
+        "3e-3",
+        "--batch",
+        "16",
+        "-o",
+        s(&run),
+    ]);
+    ok(&o, "lifelong --tap-block 1");
+    let t = tensors(&run.join("task-02"), "policy.safetensors");
+    let q = "encoders.clip.vision_model.encoder.layers.1.self_attn.q_proj";
+    assert!(t.contains_key(&format!("{q}.experts.2.a")), "no experts on the CLIP block's q");
+    let b = t.get(&format!("{q}.experts.0.b")).expect("B of expert 0");
+    assert!(flat(b).iter().any(|x| *x != 0.0), "the CLIP block's expert did not train");
+    let pre = tensors(&st.pretrained, "model.safetensors");
+    assert!(same(&t[&format!("{q}.weight")], &pre[&format!("{q}.weight")]), "the frozen CLIP weight changed");
+    // the tap run needs tapped caches: the plain ones are refused
+    let o = learn(&[
+        "lifelong",
+        "--manifest",
+        s(&st.manifest),
+        "--pretrained",
+        s(&st.pretrained),
+        "--tap-block",
+        "1",
+        "-o",
+        s(&st.root.join("run-tap-bad")),
+    ]);
+    assert!(!o.status.success());
+    assert!(common::stderr(&o).contains("tap_block"), "{}", common::stderr(&o));
+}

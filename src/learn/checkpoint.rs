@@ -139,9 +139,15 @@ pub fn read_pretrained_config(dir: &Path) -> anyhow::Result<PretrainedConfig> {
     Ok(c)
 }
 
-/// Loads the policy part of a pretrained checkpoint (no experts, no router).
-pub fn load_pretrained(dir: &Path, device: &Device) -> anyhow::Result<(PretrainedConfig, Loaded)> {
-    let cfg = read_pretrained_config(dir)?;
+/// Loads the policy part of a pretrained checkpoint (no experts, no router); with
+/// `tap_block`, the image tower's blocks from it on join the policy (the tap path).
+pub fn load_pretrained(
+    dir: &Path,
+    device: &Device,
+    tap_block: Option<usize>,
+) -> anyhow::Result<(PretrainedConfig, Loaded)> {
+    let mut cfg = read_pretrained_config(dir)?;
+    cfg.policy.tap_block = tap_block;
     let w = dir.join(crate::embed::WEIGHTS_FILE);
     let tensors =
         candle_core::safetensors::load(&w, device).with_context(|| format!("{}: cannot read", w.display()))?;

@@ -14,7 +14,7 @@ use serde::{Deserialize, Serialize};
 
 use super::policy::{Inputs, PolicyConfig};
 use super::rng::SplitMix64;
-use crate::embed::cache::{embed_topic, CacheFile, INSTRUCTION_TOPIC};
+use crate::embed::cache::{embed_topic, tap_topic, CacheFile, INSTRUCTION_TOPIC};
 use crate::format::reader::PreparedFile;
 
 pub const ACTIONS: &str = "actions";
@@ -113,6 +113,10 @@ pub struct Episode {
     pub len: usize,
     /// Per camera: (len, image_dim) frozen embeddings (from the cache), row-major.
     pub embeddings: Vec<Vec<f32>>,
+    /// Per camera: (len, S, image_dim) tokens entering the tap block (tap path only).
+    pub taps: Vec<Vec<f32>>,
+    /// Tokens per tapped frame (S).
+    pub tap_tokens: usize,
     /// Per camera: (len, H, W, 3) raw frames (pretraining only).
     pub frames: Vec<Vec<u8>>,
     pub joint: Vec<f32>,
@@ -188,6 +192,7 @@ impl TaskData {
             let gripper = f32_rows(p, &arrays[2], GRIPPER, cfg.gripper_dim)?;
             let frames: Vec<Vec<u8>> = arrays[3..].iter().map(|a| a.data.clone()).collect();
             let mut embeddings = Vec::new();
+            let (mut taps, mut tap_tokens) = (Vec::new(), 0);
             if let Some(c) = &cache {
                 let cerr = |m: String| DataError::File(c.path().into(), m);
                 for camera in &cfg.cameras {
@@ -200,6 +205,25 @@ impl TaskData {
                         )));
                     }
                     embeddings.push(vals);
+                    if let Some(block) = cfg.tap_block {
+                        let key = file.key(camera).ok_or_else(|| perr(format!("no `{camera}`")))?;
+                        let topic = tap_topic(key);
+                        let recorded = c.record().get("tap_block").cloned().unwrap_or_default();
+                        if recorded != block.to_string() {
+                            return Err(cerr(format!(
+                                "computed with tap_block `{recorded}`, the policy taps block {block} (cache-embeddings --tap-block {block})"
+                            )));
+                        }
+                        let (shape, vals) = c.read(ep, &topic).map_err(|e| cerr(e.to_string()))?;
+                        if shape.len() != 3 || shape[0] != len || shape[2] != cfg.image_dim {
+                            return Err(cerr(format!(
+                                "{topic} of episode {ep}: shape {shape:?}, expected [{len}, S, {}]",
+                                cfg.image_dim
+                            )));
+                        }
+                        tap_tokens = shape[1];
+                        taps.push(vals);
+                    }
                 }
                 if text.is_empty() {
                     let (shape, vals) = c.read(ep, INSTRUCTION_TOPIC).map_err(|e| cerr(e.to_string()))?;
@@ -215,7 +239,7 @@ impl TaskData {
             if len == 0 {
                 continue;
             }
-            episodes.push(Episode { len, embeddings, frames, joint, gripper, actions });
+            episodes.push(Episode { len, embeddings, taps, tap_tokens, frames, joint, gripper, actions });
         }
         if episodes.is_empty() {
             return Err(perr("no non-empty episode".into()));
@@ -297,12 +321,18 @@ pub fn cache_batch(
 ) -> candle_core::Result<Batch> {
     let (b, t) = (picks.len(), cfg.context);
     let mut images = vec![Vec::with_capacity(b * t * cfg.image_dim); cfg.cameras.len()];
+    let mut taps = vec![Vec::new(); if cfg.tap_block.is_some() { cfg.cameras.len() } else { 0 }];
+    let mut tap_tokens = 0;
     let (mut text, mut joint, mut gripper, mut actions, mut mask) = (vec![], vec![], vec![], vec![], vec![]);
     for s in picks {
         let task = tasks[s.task];
         let ep = &task.episodes[s.episode];
         for (c, im) in images.iter_mut().enumerate() {
             window_rows(&ep.embeddings[c], ep.len, cfg.image_dim, s.start, t, im);
+        }
+        for (c, tp) in taps.iter_mut().enumerate() {
+            tap_tokens = ep.tap_tokens;
+            window_rows(&ep.taps[c], ep.len, ep.tap_tokens * cfg.image_dim, s.start, t, tp);
         }
         text.extend_from_slice(&task.text);
         window_rows(&ep.joint, ep.len, cfg.joint_dim, s.start, t, &mut joint);
@@ -314,8 +344,18 @@ pub fn cache_batch(
         .into_iter()
         .map(|v| Tensor::from_vec(v, (b, t, cfg.image_dim), device))
         .collect::<candle_core::Result<Vec<_>>>()?;
+    let taps = if taps.is_empty() {
+        None
+    } else {
+        Some(
+            taps.into_iter()
+                .map(|v| Tensor::from_vec(v, (b, t, tap_tokens, cfg.image_dim), device))
+                .collect::<candle_core::Result<Vec<_>>>()?,
+        )
+    };
     let inputs = Inputs {
         images,
+        taps,
         text: Tensor::from_vec(text, (b, cfg.text_dim), device)?,
         joint: Tensor::from_vec(joint, (b, t, cfg.joint_dim), device)?,
         gripper: Tensor::from_vec(gripper, (b, t, cfg.gripper_dim), device)?,

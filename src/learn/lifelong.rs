@@ -145,6 +145,10 @@ pub struct LifelongConfig {
     pub er_batch: usize,
     pub ewc_gamma: f64,
     pub ewc_lambda: f64,
+    /// The tap path: image-tower blocks from this one on train with experts (caches
+    /// computed with `--tap-block` the same).
+    #[serde(default)]
+    pub tap_block: Option<usize>,
     pub seed: u64,
     #[serde(default)]
     pub eval: Option<EvalConfig>,
@@ -169,6 +173,7 @@ impl LifelongConfig {
             er_batch: 32,
             ewc_gamma: 0.9,
             ewc_lambda: 5e4,
+            tap_block: None,
             seed: 0,
             eval: None,
         }
@@ -340,6 +345,7 @@ fn closed_loop(
 fn check_caches(
     pretrained: &Path,
     manifest: &Manifest,
+    tap_block: Option<usize>,
 ) -> anyhow::Result<(String, crate::embed::preprocess::ImageSize, String)> {
     let files = locate(Some(pretrained))?;
     let enc = Encoder::load(&files, &Device::Cpu)?;
@@ -354,6 +360,14 @@ fn check_caches(
         };
         store = dtype.name().to_string();
         let tap = f.record().get("tap_block").and_then(|b| b.parse().ok());
+        if tap_block.is_some() && tap != tap_block {
+            bail!(
+                "{}: computed with tap_block {:?}; the run taps block {:?} (cache-embeddings --tap-block)",
+                cache.display(),
+                tap,
+                tap_block
+            );
+        }
         let id = enc.identity(pc.image_size, tap, dtype);
         check_cache(&t.prepared, cache, &id)
             .with_context(|| format!("the cache of task `{}` was not computed from this pretrained policy", t.name))?;
@@ -416,9 +430,9 @@ pub fn run(opts: &RunOptions, log: &dyn Fn(String)) -> anyhow::Result<PathBuf> {
     }
     std::fs::create_dir_all(run)?;
     write_atomic(&run.join("run.json"), &serde_json::to_string_pretty(&runfile)?)?;
-    let (encoder_sha, image_size, cache_dtype) = check_caches(&pretrained, &opts.manifest)?;
+    let (encoder_sha, image_size, cache_dtype) = check_caches(&pretrained, &opts.manifest, cfg.tap_block)?;
     let ctx = Ctx { cfg, run, log, dev: Device::Cpu };
-    let (pc, base) = load_pretrained(&pretrained, &ctx.dev)?;
+    let (pc, base) = load_pretrained(&pretrained, &ctx.dev, cfg.tap_block)?;
     let pcfg = pc.policy.clone();
     let t_load = Instant::now();
     let tasks = opts
@@ -782,6 +796,8 @@ fn named_base(st: &Loaded, groups: &[usize]) -> anyhow::Result<Vec<(String, Var)
         .iter()
         .filter(|(n, _)| {
             let g = n.split('.').next().unwrap_or("");
+            // the image tower's tensors (tap path) belong to the vision sub-module
+            let g = if g == "encoders" { "vision" } else { g };
             SUBMODULES.iter().position(|s| *s == g).is_some_and(|gi| groups.contains(&gi))
         })
         .map(|(k, v)| (k.clone(), v.clone()))

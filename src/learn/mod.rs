@@ -34,6 +34,7 @@
 //! | [`checkpoint`] | pretrained and lifelong checkpoint folders (safetensors + JSON) |
 //! | [`pretrain`] | `dmpel-learn pretrain`: multitask full fine-tuning, encoders included |
 //! | [`lifelong`] | `dmpel-learn lifelong`: DMPEL and the baselines, selection, replay, run directories, `--resume` |
+//! | [`tap`] | the tap path: image-tower blocks N..L−1 with experts on q and v, from cached block inputs |
 //! | [`runtime`] | the policy acting step by step in the simulator (behind the Python module) |
 
 pub mod attention;
@@ -54,6 +55,7 @@ pub mod rng;
 pub mod router;
 pub mod runtime;
 pub mod schedule;
+pub mod tap;
 pub mod train;
 
 /// Errors of the learner's building blocks.

@@ -32,6 +32,7 @@ use super::gmm::{gmm_nll, mode_mean};
 use super::lora::{LoraConfig, LoraLinear};
 use super::ops::{gelu, layer_norm};
 use super::rng::SplitMix64;
+use super::tap::TapBlocks;
 use super::{shape_err, Result};
 use crate::embed::clip::ClipConfig;
 
@@ -75,6 +76,10 @@ pub struct PolicyConfig {
     pub bias_experts: bool,
     /// The encoders' configuration (CLIP layout).
     pub clip: ClipConfig,
+    /// The tap path: image-tower blocks from this one on run in the policy, with
+    /// experts on q and v, from cached tokens ([`super::tap`]). None: cached embeddings.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub tap_block: Option<usize>,
 }
 
 impl PolicyConfig {
@@ -102,6 +107,7 @@ impl PolicyConfig {
             text_dim: clip.projection_dim,
             bias_experts: false,
             clip,
+            tap_block: None,
         }
     }
 
@@ -147,6 +153,7 @@ impl PolicyConfig {
             text_dim: clip.projection_dim,
             bias_experts: false,
             clip,
+            tap_block: None,
         }
     }
 
@@ -171,10 +178,13 @@ struct TemporalLayer {
 }
 
 /// Inputs of one batch, encoders already applied: per camera (B, T, image_dim), text
-/// (B, text_dim), joint (B, T, 7), gripper (B, T, 2).
+/// (B, text_dim), joint (B, T, 7), gripper (B, T, 2). The router's input always comes
+/// from the final embeddings (`images`), also on the tap path.
 #[derive(Clone, Debug)]
 pub struct Inputs {
     pub images: Vec<Tensor>,
+    /// Tap path: per camera the tokens entering the tap block, (B, T, S, hidden).
+    pub taps: Option<Vec<Tensor>>,
     pub text: Tensor,
     pub joint: Tensor,
     pub gripper: Tensor,
@@ -243,6 +253,7 @@ impl GmmOut {
 /// The base policy with its expert libraries.
 pub struct Policy {
     pub cfg: PolicyConfig,
+    pub tap: Option<TapBlocks>,
     pub vision: Vec<LoraLinear>,
     pub text: LoraLinear,
     pub joint: LoraLinear,
@@ -316,7 +327,20 @@ impl Policy {
         let (h, k, a) = (cfg.head_hidden, cfg.modes, cfg.action_dim);
         let head = vec![lora(hv.pp("l1"), e, h)?, lora(hv.pp("l2"), h, h)?, lora(hv.pp("out"), h, 2 * k * a + k)?];
         let device = pos.device().clone();
-        Ok(Policy { cfg, vision, text, joint, gripper, film, pos, kinds, layers, ln_f, head, device })
+        let tap = match cfg.tap_block {
+            Some(n) => {
+                let layers = cfg.clip.vision_config.num_hidden_layers;
+                if n >= layers {
+                    return Err(shape_err(
+                        "policy",
+                        format!("tap block {n}: the image tower has blocks 0..{}", layers - 1),
+                    ));
+                }
+                Some(TapBlocks::new(vb.pp("encoders").pp("clip"), &cfg.clip.vision_config, n, cfg.rank_clip)?)
+            }
+            None => None,
+        };
+        Ok(Policy { cfg, tap, vision, text, joint, gripper, film, pos, kinds, layers, ln_f, head, device })
     }
 
     pub fn device(&self) -> &Device {
@@ -327,6 +351,12 @@ impl Policy {
     pub fn groups(&self) -> Vec<GroupLayers<'_>> {
         let mut g: Vec<GroupLayers> =
             (0..SUBMODULES.len()).map(|group| GroupLayers { group, layers: vec![] }).collect();
+        if let Some(tap) = &self.tap {
+            let layers = tap.blocks.iter().flat_map(|b| [&b.q, &b.v]);
+            for (n, l) in tap.layer_names().into_iter().zip(layers) {
+                g[VISION].layers.push((n, l));
+            }
+        }
         for (c, l) in self.cfg.cameras.iter().zip(&self.vision) {
             g[VISION].layers.push((format!("vision.{}", camera_name(c)), l));
         }
@@ -348,6 +378,12 @@ impl Policy {
     /// Every adapted layer, mutable, in the order of [`Policy::groups`].
     pub fn lora_layers_mut(&mut self) -> Vec<(usize, &mut LoraLinear)> {
         let mut out: Vec<(usize, &mut LoraLinear)> = Vec::new();
+        if let Some(tap) = &mut self.tap {
+            for b in &mut tap.blocks {
+                out.push((VISION, &mut b.q));
+                out.push((VISION, &mut b.v));
+            }
+        }
         for l in &mut self.vision {
             out.push((VISION, l));
         }
@@ -371,6 +407,9 @@ impl Policy {
         let on = |g: usize| groups.contains(&g);
         for (g, l) in self.lora_layers_mut() {
             l.train_base = on(g);
+        }
+        if let Some(tap) = &mut self.tap {
+            tap.set_trainable(on(VISION));
         }
         let t = on(TEMPORAL);
         for l in &mut self.layers {
@@ -421,8 +460,26 @@ impl Policy {
         let text = self.text.forward(&x.text, &groups[TEXT])?; // (B, text_dim)
         let mut tokens =
             vec![self.joint.forward(&x.joint, &groups[STATE])?, self.gripper.forward(&x.gripper, &groups[STATE])?];
-        for (l, im) in self.vision.iter().zip(&x.images) {
-            tokens.push(l.forward(im, &groups[VISION])?);
+        match (&self.tap, &x.taps) {
+            (Some(tap), Some(taps)) => {
+                // the vision group's coefficients, one row per (sample, step)
+                let cv = &groups[VISION];
+                let de = cv.dim(1)?;
+                let cv = cv.unsqueeze(1)?.broadcast_as((b, t, de))?.contiguous()?.reshape((b * t, de))?;
+                for (l, tk) in self.vision.iter().zip(taps) {
+                    let (_, _, s, h) = tk.dims4()?;
+                    let pooled = tap.forward(&tk.reshape((b * t, s, h))?, &cv)?.reshape((b, t, h))?;
+                    tokens.push(l.forward(&pooled, &groups[VISION])?);
+                }
+            }
+            (Some(_), None) => {
+                return Err(shape_err("policy", "the tap path needs the tapped tokens (cache --tap-block)"))
+            }
+            _ => {
+                for (l, im) in self.vision.iter().zip(&x.images) {
+                    tokens.push(l.forward(im, &groups[VISION])?);
+                }
+            }
         }
         let n = tokens.len();
         let x0 = Tensor::stack(&tokens, 2)?; // (B, T, N, E)

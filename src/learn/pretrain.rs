@@ -160,7 +160,7 @@ pub fn pretrain(opts: &PretrainOptions, log: &dyn Fn(String)) -> anyhow::Result<
             let texts = enc.embed_texts(&instructions.iter().map(String::as_str).collect::<Vec<_>>())?; // (tasks, P)
             let idx = Tensor::from_vec(fb.tasks.iter().map(|&i| i as u32).collect::<Vec<_>>(), b, dev)?;
             let text = texts.index_select(&idx, 0)?;
-            let inputs = Inputs { images, text, joint: fb.joint, gripper: fb.gripper };
+            let inputs = Inputs { images, taps: None, text, joint: fb.joint, gripper: fb.gripper };
             let out = policy.forward(&inputs, None, Some(&mut drop_rng))?;
             let loss = out.nll(&fb.actions, &fb.mask)?;
             sum += loss.to_scalar::<f32>()? as f64;

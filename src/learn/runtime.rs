@@ -40,6 +40,8 @@ impl Default for RuntimeOptions {
 
 struct Step {
     images: Vec<Vec<f32>>,
+    /// Tap path: per camera the (S, hidden) tokens entering the tap block.
+    taps: Vec<Vec<f32>>,
     joint: Vec<f32>,
     gripper: Vec<f32>,
 }
@@ -67,7 +69,7 @@ impl PolicyRuntime {
         let (meta, loaded) = if checkpoint_dir.join(POLICY_JSON).is_file() {
             load_lifelong(checkpoint_dir, dev)?
         } else if checkpoint_dir.join(crate::embed::CONFIG_FILE).is_file() {
-            let (pc, loaded) = load_pretrained(checkpoint_dir, dev)?;
+            let (pc, loaded) = load_pretrained(checkpoint_dir, dev, None)?;
             let meta = PolicyMeta {
                 format: LIFELONG_FORMAT.into(),
                 method: "pretrained".into(),
@@ -137,7 +139,8 @@ impl PolicyRuntime {
         Ok(())
     }
 
-    fn embed(&mut self, rgb: &[u8], height: usize, width: usize) -> anyhow::Result<Vec<f32>> {
+    /// One frame → (pooled embedding, tapped tokens when the policy taps a block).
+    fn embed(&mut self, rgb: &[u8], height: usize, width: usize) -> anyhow::Result<(Vec<f32>, Vec<f32>)> {
         if rgb.len() != height * width * 3 {
             bail!("image has {} bytes, expected {height}x{width}x3", rgb.len());
         }
@@ -156,11 +159,17 @@ impl PolicyRuntime {
         pre.frame_into(rgb, &mut px);
         let s = pre.side;
         let pixels = Tensor::from_vec(px, (1, 3, s, s), &self.opts.device)?;
-        let mut v: Vec<f32> = self.encoder.vision.forward(&pixels, None)?.pooled.flatten_all()?.to_vec1()?;
+        let out = self.encoder.vision.forward(&pixels, self.meta.policy.tap_block)?;
+        let mut v: Vec<f32> = out.pooled.flatten_all()?.to_vec1()?;
+        let mut tap: Vec<f32> = match out.tap {
+            Some(t) => t.flatten_all()?.to_vec1()?,
+            None => Vec::new(),
+        };
         if self.meta.cache_dtype == "f16" {
             round_f16(&mut v);
+            round_f16(&mut tap);
         }
-        Ok(v)
+        Ok((v, tap))
     }
 
     /// One control step: images H×W×3 rgb8 as LIBERO's env returns them, joint (7),
@@ -188,8 +197,14 @@ impl PolicyRuntime {
                 cfg.gripper_dim
             );
         }
-        let images = vec![self.embed(agentview, height, width)?, self.embed(eye_in_hand, height, width)?];
-        self.history.push_back(Step { images, joint: joint.to_vec(), gripper: gripper.to_vec() });
+        let (a, ta) = self.embed(agentview, height, width)?;
+        let (e, te) = self.embed(eye_in_hand, height, width)?;
+        self.history.push_back(Step {
+            images: vec![a, e],
+            taps: vec![ta, te],
+            joint: joint.to_vec(),
+            gripper: gripper.to_vec(),
+        });
         while self.history.len() > cfg.context {
             self.history.pop_front();
         }
@@ -200,8 +215,20 @@ impl PolicyRuntime {
         let images = (0..cfg.cameras.len())
             .map(|c| Tensor::from_vec(cat(&|s: &Step| &s.images[c]), (1, t, cfg.image_dim), dev))
             .collect::<candle_core::Result<Vec<_>>>()?;
+        let taps = match cfg.tap_block {
+            Some(_) => {
+                let s = self.history.back().map(|st| st.taps[0].len() / cfg.image_dim).unwrap_or(0);
+                Some(
+                    (0..cfg.cameras.len())
+                        .map(|c| Tensor::from_vec(cat(&|st: &Step| &st.taps[c]), (1, t, s, cfg.image_dim), dev))
+                        .collect::<candle_core::Result<Vec<_>>>()?,
+                )
+            }
+            None => None,
+        };
         let inputs = Inputs {
             images,
+            taps,
             text: Tensor::from_vec(text, (1, cfg.text_dim), dev)?,
             joint: Tensor::from_vec(cat(&|s: &Step| &s.joint), (1, t, cfg.joint_dim), dev)?,
             gripper: Tensor::from_vec(cat(&|s: &Step| &s.gripper), (1, t, cfg.gripper_dim), dev)?,

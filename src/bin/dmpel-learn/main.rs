@@ -159,6 +159,10 @@ struct LifelongArgs {
     ewc_gamma: f64,
     #[arg(long, default_value_t = 5e4)]
     ewc_lambda: f64,
+    /// The tap path: the image tower's blocks from N on train with experts on q and v,
+    /// from caches computed with `cache-embeddings --tap-block N`
+    #[arg(long)]
+    tap_block: Option<usize>,
     /// The closed-loop evaluator (`tools/dmpel-sim`); with it, every task is evaluated after training
     #[arg(long)]
     sim: Option<PathBuf>,
@@ -236,6 +240,7 @@ fn lifelong_cmd(a: LifelongArgs) -> anyhow::Result<PathBuf> {
     c.er_fraction = a.er_fraction;
     c.ewc_gamma = a.ewc_gamma;
     c.ewc_lambda = a.ewc_lambda;
+    c.tap_block = a.tap_block;
     let manifest = a.data.manifest(true)?;
     if a.selection == Selection::ClosedLoop && a.sim.is_none() {
         return Err(UsageError("--selection closed-loop needs --sim (the evaluator, tools/dmpel-sim)".into()).into());
