@@ -342,3 +342,67 @@ fn tap_path_reproduces_cached_embeddings_and_trains_experts_in_clip_blocks() {
     assert!(!o.status.success());
     assert!(common::stderr(&o).contains("tap_block"), "{}", common::stderr(&o));
 }
+
+#[test]
+fn pruning_removes_exactly_the_under_activated_experts() {
+    let st = setup();
+    let read = |p: PathBuf| -> serde_json::Value {
+        serde_json::from_str(&std::fs::read_to_string(p).expect("read")).expect("json")
+    };
+    // the same run without pruning gives the activations pruning will see (pruning
+    // happens after the last task's replay, so everything before it is identical)
+    let plain = st.root.join("run-prune-ref");
+    ok(&lifelong("dmpel", &plain, &["--top-k", "1"]), "reference run");
+    // pruning after task 1 (every 2nd task), then task 2 learns on the pruned library
+    let mut acc = vec![vec![0f64; 2]; 6]; // sum over tasks 0, 1 of the mean coefficient
+    for k in 0..2 {
+        let state = read(plain.join(format!("task-{k:02}")).join("state.json"));
+        for (g, row) in state["activation"].as_array().expect("activation").iter().enumerate() {
+            for (j, v) in row.as_array().expect("row").iter().enumerate() {
+                acc[g][j] += v.as_f64().expect("number");
+            }
+        }
+    }
+    let mut all: Vec<f64> = acc.iter().flatten().copied().collect();
+    all.sort_by(f64::total_cmp);
+    let xi = all[all.len() / 2]; // about half the experts go
+    let run = st.root.join("run-prune");
+    ok(
+        &lifelong("dmpel", &run, &["--top-k", "1", "--prune-threshold", &xi.to_string(), "--prune-every", "2"]),
+        "prune",
+    );
+    let events = read(run.join("task-01").join("pruning.json"));
+    let mut removed_total = 0;
+    let (meta, loaded) = load_lifelong(&run.join("task-02"), &Device::Cpu).expect("load pruned checkpoint");
+    let sizes = loaded.policy.experts_per_group();
+    for g in 0..6 {
+        let mut want: Vec<usize> = (0..2).filter(|&j| acc[g][j] <= xi).collect();
+        if want.len() == 2 {
+            let best = (0..2).max_by(|&a, &b| acc[g][a].total_cmp(&acc[g][b])).expect("best");
+            want.retain(|&j| j != best);
+        }
+        let got: Vec<usize> = events
+            .as_array()
+            .expect("events")
+            .iter()
+            .filter(|e| e["group"] == g)
+            .flat_map(|e| e["removed"].as_array().expect("removed").iter().map(|v| v.as_u64().expect("index") as usize))
+            .collect();
+        assert_eq!(got, want, "group {g}: accumulated {:?}, ξ = {xi}", acc[g]);
+        assert_eq!(sizes[g], 3 - want.len(), "group {g} library size");
+        removed_total += want.len();
+    }
+    assert!(removed_total > 0, "nothing pruned at ξ = {xi}");
+    let router = loaded.router.expect("router");
+    assert_eq!(router.config().group_sizes(), sizes, "router outputs follow the libraries");
+    let recorded = if meta.experts_per_group.is_empty() { vec![meta.experts; 6] } else { meta.experts_per_group };
+    assert_eq!(recorded, sizes);
+    assert!(!run.join("task-02").join("pruning.json").exists(), "task 2 is not a pruning task");
+    // task 2's samples were stored with the pruned (then grown) library
+    let b2 = ReplayBuffer::read(run.join("task-02").join("replay.mcap")).expect("replay");
+    let want: Vec<u16> = sizes.iter().map(|&n| n as u16).collect();
+    assert!(b2.samples().iter().all(|s| s.experts == want));
+    let res = read(run.join("results.json"));
+    assert_eq!(res["experts"][2].as_array().expect("experts").len(), 6);
+    assert_eq!(res["experts"][2][0].as_u64().expect("n") as usize, sizes[0]);
+}

@@ -500,7 +500,7 @@ fn mode_mean_takes_likeliest_mode() {
 }
 
 fn tiny_router(dropout: f64) -> Router {
-    let cfg = RouterConfig { input: 4, hidden: 5, groups: 2, experts: 4, top_k: 2, dropout };
+    let cfg = RouterConfig { input: 4, hidden: 5, groups: 2, experts: 4, top_k: 2, dropout, sizes: vec![] };
     Router::new(cfg, 13, DType::F64, &Device::Cpu).unwrap()
 }
 
@@ -569,4 +569,39 @@ fn pad_coefficients_per_group() {
     assert_eq!(p, vec![vec![1.0, 2.0, 0.0, 0.0, 3.0, 4.0, 0.0, 0.0], vec![5.0, 6.0, 0.0, 0.0, 7.0, 8.0, 0.0, 0.0]]);
     assert!(pad_coefficients(&old, 2, 1).is_err());
     assert!(pad_coefficients(&old, 3, 4).is_err());
+}
+
+#[test]
+fn router_pruning_removes_exactly_those_outputs_and_growth_follows() {
+    let dev = Device::Cpu;
+    let mut cfg = RouterConfig::new(4, 3, 3);
+    cfg.top_k = 3;
+    let mut r = Router::new(cfg, 5, DType::F32, &dev).unwrap();
+    let x = Tensor::randn(0f32, 1.0, (2, 4), &dev).unwrap();
+    let before: Vec<Vec<f32>> = r.scores(&x).unwrap().to_vec2().unwrap(); // groups of 3: [0..3) [3..6) [6..9)
+    r.prune(1, &[0, 2]).unwrap();
+    assert_eq!(r.config().group_sizes(), vec![3, 1, 3]);
+    let after: Vec<Vec<f32>> = r.scores(&x).unwrap().to_vec2().unwrap();
+    for (b, a) in before.iter().zip(&after) {
+        let kept: Vec<f32> = [0, 1, 2, 4, 6, 7, 8].iter().map(|&i| b[i]).collect();
+        assert_eq!(a, &kept, "the remaining outputs are the old ones, in order");
+    }
+    r.grow().unwrap();
+    assert_eq!(r.config().group_sizes(), vec![4, 2, 4]);
+    let grown: Vec<Vec<f32>> = r.scores(&x).unwrap().to_vec2().unwrap();
+    for (a, g) in after.iter().zip(&grown) {
+        // new outputs score 2·sigmoid(0) = 1; old ones unchanged
+        let old: Vec<f32> = [0, 1, 2, 4, 6, 7, 8].iter().map(|&i| g[i]).collect();
+        assert_eq!(&old[..], &a[..]);
+        for i in [3, 5, 9] {
+            assert!((g[i] - 1.0).abs() < 1e-6);
+        }
+    }
+    // top-k inside groups of unequal size keeps min(k, size) per group
+    let c: Vec<Vec<f32>> = r.forward(&x, None).unwrap().to_vec2().unwrap();
+    for row in &c {
+        let nz = |a: usize, b: usize| row[a..b].iter().filter(|v| **v != 0.0).count();
+        assert_eq!((nz(0, 4), nz(4, 6), nz(6, 10)), (3, 2, 3));
+    }
+    assert!(r.prune(1, &[5]).is_err());
 }

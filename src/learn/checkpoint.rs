@@ -54,8 +54,11 @@ pub struct PolicyMeta {
     pub format: String,
     pub method: String,
     pub policy: PolicyConfig,
-    /// Experts per adapted layer.
+    /// Experts per adapted layer (the largest sub-module's count).
     pub experts: usize,
+    /// Experts per layer of each sub-module when pruning made them differ; empty: all `experts`.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub experts_per_group: Vec<usize>,
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub router: Option<RouterConfig>,
     /// Coefficients are one-hot at the oracle slot (TAIL), not routed.
@@ -176,8 +179,9 @@ pub fn load_lifelong(dir: &Path, device: &Device) -> anyhow::Result<(PolicyMeta,
     load_varmap(&varmap, &tensors, &w)?;
     let names: Vec<String> =
         policy.groups().into_iter().flat_map(|g| g.layers.into_iter().map(|(n, _)| n)).collect::<Vec<_>>();
-    for (name, (_, layer)) in names.iter().zip(policy.lora_layers_mut()) {
-        for j in 0..meta.experts {
+    for (name, (group, layer)) in names.iter().zip(policy.lora_layers_mut()) {
+        let n = meta.experts_per_group.get(group).copied().unwrap_or(meta.experts);
+        for j in 0..n {
             let get = |part: &str| -> anyhow::Result<Tensor> {
                 let key = format!("{name}.experts.{j}.{part}");
                 tensors.get(&key).cloned().with_context(|| format!("{}: no tensor `{key}`", w.display()))

@@ -34,7 +34,7 @@ use super::ewc::Ewc;
 use super::policy::{Policy, SUBMODULES};
 use super::replay::ReplayBuffer;
 use super::rng::SplitMix64;
-use super::router::{top_k_per_group, Router, RouterConfig};
+use super::router::{top_k_sizes, Router, RouterConfig};
 use super::train::{OptimConfig, Trainer};
 use crate::embed::cache::check_cache;
 use crate::embed::{locate, Encoder, StoreDType};
@@ -141,6 +141,14 @@ pub struct LifelongConfig {
     pub router_dropout: f64,
     pub replay_ratio: f64,
     pub replay_epochs: usize,
+    /// Pruning (METHOD.md §5.5): drop experts whose accumulated coefficient is at most
+    /// this (ξ), every `prune_every` tasks. The accumulated coefficient is a SUM over the
+    /// tasks since the last pruning of the expert's per-sample MEAN coefficient on that
+    /// task's data (last epoch). None: no pruning (the release).
+    #[serde(default)]
+    pub prune_threshold: Option<f64>,
+    #[serde(default = "one")]
+    pub prune_every: usize,
     pub er_fraction: f64,
     pub er_batch: usize,
     pub ewc_gamma: f64,
@@ -169,6 +177,8 @@ impl LifelongConfig {
             router_dropout: 0.15,
             replay_ratio: 0.05,
             replay_epochs: 10,
+            prune_threshold: None,
+            prune_every: 1,
             er_fraction: 0.2,
             er_batch: 32,
             ewc_gamma: 0.9,
@@ -178,6 +188,42 @@ impl LifelongConfig {
             eval: None,
         }
     }
+}
+
+fn one() -> usize {
+    1
+}
+
+/// One pruning: after task `after_task`, experts `removed` of sub-module `group`
+/// (indices at that time) left every layer and the router (`task-KK/pruning.json`).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct PruneEvent {
+    pub after_task: usize,
+    pub group: usize,
+    pub removed: Vec<usize>,
+}
+
+/// Every pruning of finished tasks before `slot`, in order.
+fn prune_events(run: &Path, slot: usize) -> anyhow::Result<Vec<PruneEvent>> {
+    let mut out = Vec::new();
+    for k in 0..slot {
+        let p = task_dir(run, k).join("pruning.json");
+        if let Ok(text) = std::fs::read_to_string(&p) {
+            let ev: Vec<PruneEvent> =
+                serde_json::from_str(&text).with_context(|| format!("{}: not JSON", p.display()))?;
+            out.extend(ev);
+        }
+    }
+    Ok(out)
+}
+
+/// Task `k`'s replay samples in today's expert numbering (later prunings applied).
+fn read_replay(run: &Path, k: usize, events: &[PruneEvent]) -> anyhow::Result<ReplayBuffer> {
+    let mut b = ReplayBuffer::read(task_dir(run, k).join("replay.mcap"))?;
+    for e in events.iter().filter(|e| e.after_task >= k) {
+        b.remove_experts(e.group, &e.removed)?;
+    }
+    Ok(b)
 }
 
 #[derive(Clone, Debug, Serialize, Deserialize)]
@@ -210,6 +256,11 @@ pub struct TaskState {
     pub replay_loss: Vec<f64>,
     /// Mean coefficient per sub-module and expert on this task's data in the last epoch.
     pub activation: Vec<Vec<f64>>,
+    /// Experts per sub-module after this task (after pruning).
+    #[serde(default)]
+    pub experts_per_group: Vec<usize>,
+    #[serde(default)]
+    pub pruned: Vec<PruneEvent>,
     pub wall_s: f64,
 }
 
@@ -288,7 +339,7 @@ pub fn inference_coefficients(
     let router = router.context("checkpoint has routed experts but no router")?;
     let k = top_k.unwrap_or(router.config().top_k);
     let s = router.scores(r)?;
-    Ok(Some(top_k_per_group(&s, m, k)?))
+    Ok(Some(top_k_sizes(&s, &router.config().group_sizes(), k)?))
 }
 
 /// Closed-loop success of a checkpoint on tasks (ids, slots) of a split; also the
@@ -447,6 +498,7 @@ pub fn run(opts: &RunOptions, log: &dyn Fn(String)) -> anyhow::Result<PathBuf> {
         method: cfg.method.name().into(),
         policy: pcfg.clone(),
         experts: 0,
+        experts_per_group: Vec::new(),
         router: None,
         oracle: cfg.method == Method::Tail,
         fixed_coefficients: cfg.method == Method::SeqftLora,
@@ -561,6 +613,7 @@ fn learn_task(
             }
             _ => {
                 let mut rc = RouterConfig::new(input, SUBMODULES.len(), d);
+                rc.set_sizes(st.policy.experts_per_group());
                 rc.top_k = cfg.top_k;
                 rc.dropout = cfg.router_dropout;
                 let r = Router::new(rc, seed ^ 0x524f_5554, DType::F32, dev)?;
@@ -602,7 +655,9 @@ fn learn_task(
     let mut mem_rng = SplitMix64::new(seed ^ 0x004d_454d);
     let mut replay_rng = SplitMix64::new(seed ^ 0x0052_4550);
     let mut new_replay = ReplayBuffer::new(SUBMODULES.len(), st.policy.cfg.router_input());
-    let mut c_total = vec![0f64; SUBMODULES.len() * d.max(1)];
+    let sizes = st.policy.experts_per_group();
+    let width: usize = sizes.iter().sum();
+    let mut c_total = vec![0f64; width.max(1)];
     let mut c_count = 0usize;
     let tmp = ctx.run.join(format!(".task-{slot:02}.epochs"));
     let _ = std::fs::remove_dir_all(&tmp);
@@ -645,7 +700,7 @@ fn learn_task(
                         }
                         c_count += 1;
                         if replay_rng.uniform() < cfg.replay_ratio {
-                            new_replay.push(slot as u32, ri, ci, d)?;
+                            new_replay.push_sized(slot as u32, ri, ci, &sizes)?;
                         }
                     }
                 }
@@ -665,7 +720,7 @@ fn learn_task(
                     let eval = sel_eval.as_ref().context("--selection closed-loop needs the evaluator (--sim)")?;
                     let dir = tmp.join(format!("epoch-{epoch:02}"));
                     let mut m = meta.clone();
-                    m.experts = d;
+                    set_experts(&mut m, &st.policy);
                     m.router = st.router.as_ref().map(|r| r.config().clone());
                     m.slot = slot;
                     m.instructions = all[..=slot].iter().map(|t| t.instruction.clone()).collect();
@@ -687,7 +742,7 @@ fn learn_task(
                     log(format!("  held-out NLL {nll:.4}"));
                     let dir = tmp.join(format!("epoch-{epoch:02}"));
                     let mut m = meta.clone();
-                    m.experts = d;
+                    set_experts(&mut m, &st.policy);
                     m.router = st.router.as_ref().map(|r| r.config().clone());
                     save_lifelong(&dir, &m, &st)?;
                     nll
@@ -709,7 +764,7 @@ fn learn_task(
     // 4. keep the earliest best epoch
     let chosen = best.map(|b| b.1).unwrap_or(cfg.epochs);
     ts.chosen_epoch = chosen;
-    meta.experts = d;
+    set_experts(meta, &st.policy);
     meta.slot = slot;
     meta.instructions = all[..=slot].iter().map(|t| t.instruction.clone()).collect();
     if chosen != cfg.epochs && cfg.selection != Selection::Last {
@@ -723,21 +778,25 @@ fn learn_task(
         l.library.freeze_newest()?;
     }
     // 5. coefficient replay (DMPEL)
+    let offsets: Vec<usize> = sizes.iter().scan(0, |a, &n| Some(std::mem::replace(a, *a + n))).collect();
     ts.activation = (0..SUBMODULES.len())
-        .map(|g| (0..d).map(|j| c_total.get(g * d + j).copied().unwrap_or(0.0) / c_count.max(1) as f64).collect())
+        .map(|g| {
+            (0..sizes[g]).map(|j| c_total.get(offsets[g] + j).copied().unwrap_or(0.0) / c_count.max(1) as f64).collect()
+        })
         .collect();
     let dir = task_dir(ctx.run, slot);
     let mut replay_bytes = 0;
     if method == Method::Dmpel {
+        let events = prune_events(ctx.run, slot)?;
         let mut buffer = ReplayBuffer::new(SUBMODULES.len(), st.policy.cfg.router_input());
         for k in 0..slot {
-            buffer.extend(ReplayBuffer::read(task_dir(ctx.run, k).join("replay.mcap"))?)?;
+            buffer.extend(read_replay(ctx.run, k, &events)?)?;
         }
         ts.replay_samples = new_replay.len();
         buffer.extend(new_replay.clone())?;
         replay_bytes = buffer.payload_bytes();
         let router = st.router.as_mut().context("router")?;
-        ts.replay_loss = coefficient_replay(router, &buffer, d, cfg, seed, dev)?;
+        ts.replay_loss = coefficient_replay(router, &buffer, &sizes, cfg, seed, dev)?;
         log(format!(
             "  coefficient replay: {} samples ({} bytes), loss {:.5} -> {:.5}",
             buffer.len(),
@@ -746,6 +805,42 @@ fn learn_task(
             ts.replay_loss.last().copied().unwrap_or(0.0)
         ));
     }
+    // 5b. pruning (DMPEL, every `prune_every` tasks)
+    if let (Method::Dmpel, Some(xi)) = (method, cfg.prune_threshold) {
+        if (slot + 1).is_multiple_of(cfg.prune_every.max(1)) {
+            let since = prune_events(ctx.run, slot)?.last().map(|e| e.after_task + 1).unwrap_or(0);
+            let mut rows: Vec<Vec<Vec<f64>>> = Vec::new();
+            for k in since..slot {
+                let text = std::fs::read_to_string(task_dir(ctx.run, k).join("state.json"))?;
+                rows.push(serde_json::from_str::<TaskState>(&text)?.activation);
+            }
+            rows.push(ts.activation.clone());
+            for g in 0..SUBMODULES.len() {
+                let acc: Vec<f64> = (0..sizes[g])
+                    .map(|j| rows.iter().map(|r| r.get(g).and_then(|v| v.get(j)).copied().unwrap_or(0.0)).sum())
+                    .collect();
+                let mut removed: Vec<usize> = (0..sizes[g]).filter(|&j| acc[j] <= xi).collect();
+                if removed.len() == sizes[g] {
+                    // keep the most used expert of a sub-module
+                    let best = (0..sizes[g]).max_by(|&a, &b| acc[a].total_cmp(&acc[b])).unwrap_or(0);
+                    removed.retain(|&j| j != best);
+                }
+                if removed.is_empty() {
+                    continue;
+                }
+                st.policy.remove_experts(g, &removed)?;
+                st.router.as_mut().context("router")?.prune(g, &removed)?;
+                new_replay.remove_experts(g, &removed)?;
+                log(format!(
+                    "  pruned {} experts {removed:?} (accumulated coefficients {acc:.3?} ≤ ξ = {xi})",
+                    SUBMODULES[g]
+                ));
+                ts.pruned.push(PruneEvent { after_task: slot, group: g, removed });
+            }
+            set_experts(meta, &st.policy);
+        }
+    }
+    ts.experts_per_group = st.policy.experts_per_group();
     if method == Method::Ewc {
         // θ* from the chosen checkpoint's values (its vars, after a reload)
         ewc.consolidate(&named_base(&st, method.base_groups())?, per_epoch)?;
@@ -762,6 +857,9 @@ fn learn_task(
     save_lifelong(&tmpdir, meta, &st)?;
     if method == Method::Dmpel {
         new_replay.write(tmpdir.join("replay.mcap"))?;
+        if !ts.pruned.is_empty() {
+            write_atomic(&tmpdir.join("pruning.json"), &serde_json::to_string_pretty(&ts.pruned)?)?;
+        }
     }
     if method == Method::Ewc {
         ewc.save(tmpdir.join("ewc.safetensors"))?;
@@ -789,6 +887,13 @@ fn learn_task(
     Ok(st)
 }
 
+/// Records the policy's library sizes in its checkpoint description.
+fn set_experts(meta: &mut PolicyMeta, policy: &Policy) {
+    let sizes = policy.experts_per_group();
+    meta.experts = policy.experts();
+    meta.experts_per_group = if sizes.iter().all(|&n| n == meta.experts) { Vec::new() } else { sizes };
+}
+
 /// The base vars of the sub-modules in `groups`, sorted by name.
 fn named_base(st: &Loaded, groups: &[usize]) -> anyhow::Result<Vec<(String, Var)>> {
     let data = st.varmap.data().lock().map_err(|_| anyhow::anyhow!("var map lock poisoned"))?;
@@ -811,7 +916,7 @@ fn named_base(st: &Loaded, groups: &[usize]) -> anyhow::Result<Vec<(String, Var)
 fn coefficient_replay(
     router: &mut Router,
     buffer: &ReplayBuffer,
-    d: usize,
+    sizes: &[usize],
     cfg: &LifelongConfig,
     seed: u64,
     dev: &Device,
@@ -829,7 +934,7 @@ fn coefficient_replay(
         shuffle(&mut order, &mut rng);
         let mut sum = 0.0;
         for chunk in order.chunks(cfg.batch) {
-            let (r, c) = buffer.batch(chunk, d, dev)?;
+            let (r, c) = buffer.batch_sized(chunk, sizes, dev)?;
             let pred = router.forward(&r, None)?;
             let loss = ((pred - c)?.sqr()?.sum(1)?.mean_all()? * 0.5)?;
             sum += loss.to_scalar::<f32>()? as f64;
@@ -947,7 +1052,17 @@ fn write_results(ctx: &Ctx, all: &[TaskData], manifest: &Manifest) -> anyhow::Re
     }
     if cfg.method.uses_experts() {
         res["submodules"] = SUBMODULES.to_vec().into();
-        res["experts"] = states.iter().map(|s| vec![s.experts; SUBMODULES.len()]).collect::<Vec<_>>().into();
+        res["experts"] = states
+            .iter()
+            .map(|s| {
+                if s.experts_per_group.is_empty() {
+                    vec![s.experts; SUBMODULES.len()]
+                } else {
+                    s.experts_per_group.clone()
+                }
+            })
+            .collect::<Vec<_>>()
+            .into();
     }
     if cfg.method == Method::Dmpel {
         res["replay_bytes"] = states.iter().map(|s| s.replay_bytes).collect::<Vec<_>>().into();

@@ -93,6 +93,19 @@ impl ExpertLibrary {
         Ok(())
     }
 
+    /// Pruning: removes the frozen experts at `indices` (library order); later ones move up.
+    pub fn remove_frozen(&mut self, indices: &[usize]) -> Result<()> {
+        if let Some(&j) = indices.iter().find(|&&j| j >= self.frozen.len()) {
+            return Err(shape_err("remove_frozen", format!("expert {j} of {} frozen ones", self.frozen.len())));
+        }
+        let mut j = 0;
+        self.frozen.retain(|_| {
+            j += 1;
+            !indices.contains(&(j - 1))
+        });
+        Ok(())
+    }
+
     /// Makes the last frozen expert trainable again (sequential fine-tuning of one LoRA set).
     pub fn thaw_last(&mut self) -> Result<()> {
         if self.newest.is_some() {

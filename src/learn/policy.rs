@@ -420,9 +420,24 @@ impl Policy {
         }
     }
 
-    /// Experts per layer (the same in every layer: one per task, minus pruned ones).
+    /// Experts per layer (one per task; the largest group's count after pruning).
     pub fn experts(&self) -> usize {
-        self.text.library.len()
+        self.experts_per_group().into_iter().max().unwrap_or(0)
+    }
+
+    /// Experts per layer of every sub-module (equal unless pruning removed some).
+    pub fn experts_per_group(&self) -> Vec<usize> {
+        self.groups().iter().map(|g| g.layers.first().map(|(_, l)| l.library.len()).unwrap_or(0)).collect()
+    }
+
+    /// Pruning: removes experts `removed` (library indices) from every layer of `group`.
+    pub fn remove_experts(&mut self, group: usize, removed: &[usize]) -> Result<()> {
+        for (g, l) in self.lora_layers_mut() {
+            if g == group {
+                l.library.remove_frozen(removed)?;
+            }
+        }
+        Ok(())
     }
 
     /// Adds one expert to every adapted layer (A orthogonal to the layer's others, B = 0).

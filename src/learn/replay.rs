@@ -146,24 +146,31 @@ impl ReplayBuffer {
     /// Stores one sample: `r` (input_dim), `c` dense (M, D) row-major with D =
     /// `experts_per_group`. Every non-zero of c is kept (whatever their number), as f16.
     pub fn push(&mut self, task: u32, r: &[f32], c: &[f32], experts_per_group: usize) -> Result<()> {
+        self.push_sized(task, r, c, &vec![experts_per_group; self.groups])
+    }
+
+    /// As [`ReplayBuffer::push`] for libraries of different sizes per group: `c` holds
+    /// group g's `sizes[g]` coefficients after those of groups < g.
+    pub fn push_sized(&mut self, task: u32, r: &[f32], c: &[f32], sizes: &[usize]) -> Result<()> {
         const OP: &str = "replay push";
-        let (m, d) = (self.groups, experts_per_group);
+        let m = self.groups;
         if r.len() != self.input_dim {
             return Err(shape_err(OP, format!("router input has {} values, buffer holds {}", r.len(), self.input_dim)));
         }
-        if c.len() != m * d {
-            return Err(shape_err(OP, format!("{} coefficients are not {m} groups of {d}", c.len())));
+        if sizes.len() != m || c.len() != sizes.iter().sum::<usize>() {
+            return Err(shape_err(OP, format!("{} coefficients are not {m} groups of {sizes:?}", c.len())));
         }
-        if d > usize::from(u16::MAX) {
+        if let Some(d) = sizes.iter().find(|&&d| d > usize::from(u16::MAX)) {
             return Err(shape_err(OP, format!("{d} experts per group: at most {} can be stored", u16::MAX)));
         }
         let input =
             r.iter().enumerate().map(|(i, &v)| to_f16_bits(OP, &format!("r[{i}]"), v)).collect::<Result<_>>()?;
         let mut counts = Vec::with_capacity(m);
         let (mut index, mut value) = (Vec::new(), Vec::new());
-        for g in 0..m {
+        let mut at = 0;
+        for (g, &d) in sizes.iter().enumerate() {
             let mut n = 0u16;
-            for (i, &v) in c[g * d..(g + 1) * d].iter().enumerate() {
+            for (i, &v) in c[at..at + d].iter().enumerate() {
                 if v != 0.0 {
                     index.push(i as u16);
                     value.push(to_f16_bits(OP, &format!("c[{g}][{i}]"), v)?);
@@ -171,8 +178,10 @@ impl ReplayBuffer {
                 }
             }
             counts.push(n);
+            at += d;
         }
-        self.samples.push(ReplaySample { task, experts: vec![d as u16; m], input, counts, index, value });
+        let experts = sizes.iter().map(|&d| d as u16).collect();
+        self.samples.push(ReplaySample { task, experts, input, counts, index, value });
         Ok(())
     }
 
@@ -212,32 +221,43 @@ impl ReplayBuffer {
 
     /// The samples at `indices` (a shuffled mini-batch), as [`ReplayBuffer::tensors`].
     pub fn batch(&self, indices: &[usize], d_new: usize, device: &Device) -> Result<(Tensor, Tensor)> {
+        self.batch_sized(indices, &vec![d_new; self.groups], device)
+    }
+
+    /// As [`ReplayBuffer::batch`] for libraries of different sizes per group (after
+    /// pruning): group g's coefficients are the `sizes[g]` columns after those of groups < g.
+    pub fn batch_sized(&self, indices: &[usize], sizes: &[usize], device: &Device) -> Result<(Tensor, Tensor)> {
         const OP: &str = "replay batch";
         let (n, m, k) = (indices.len(), self.groups, self.input_dim);
+        if sizes.len() != m {
+            return Err(shape_err(OP, format!("{} group sizes for {m} groups", sizes.len())));
+        }
+        let width: usize = sizes.iter().sum();
+        let offsets: Vec<usize> = sizes.iter().scan(0, |a, &s| Some(std::mem::replace(a, *a + s))).collect();
         let mut r = Vec::with_capacity(n * k);
-        let mut c = vec![0f32; n * m * d_new];
+        let mut c = vec![0f32; n * width];
         for (row, &i) in indices.iter().enumerate() {
             let s = self
                 .samples
                 .get(i)
                 .ok_or_else(|| shape_err(OP, format!("sample {i} of a buffer of {}", self.samples.len())))?;
-            if let Some(g) = s.experts.iter().position(|&e| usize::from(e) > d_new) {
+            if let Some(g) = (0..m).find(|&g| usize::from(s.experts[g]) > sizes[g]) {
                 return Err(shape_err(
                     OP,
-                    format!("sample {i} has {} experts in group {g}, cannot pad down to {d_new}", s.experts[g]),
+                    format!("sample {i} has {} experts in group {g}, cannot pad down to {}", s.experts[g], sizes[g]),
                 ));
             }
             r.extend(s.input.iter().map(|&b| f16::from_bits(b).to_f32()));
             let mut at = 0;
             for (g, &cnt) in s.counts.iter().enumerate() {
-                let base = row * m * d_new + g * d_new;
+                let base = row * width + offsets[g];
                 for e in at..at + usize::from(cnt) {
                     c[base + usize::from(s.index[e])] = f16::from_bits(s.value[e]).to_f32();
                 }
                 at += usize::from(cnt);
             }
         }
-        Ok((Tensor::from_vec(r, (n, k), device)?, Tensor::from_vec(c, (n, m * d_new), device)?))
+        Ok((Tensor::from_vec(r, (n, k), device)?, Tensor::from_vec(c, (n, width), device)?))
     }
 
     /// Pruning: drops the entries of experts `removed` (current numbering) of `group` and

@@ -24,16 +24,39 @@ pub struct RouterConfig {
     pub hidden: usize,
     /// M, the number of sub-modules (groups).
     pub groups: usize,
-    /// D, the library size of every group.
+    /// D, the library size of every group (the largest one after pruning).
     pub experts: usize,
     pub top_k: usize,
     pub dropout: f64,
+    /// Per-group library sizes once pruning made them differ; empty: every group has
+    /// `experts`. The output is the groups' blocks one after another.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub sizes: Vec<usize>,
 }
 
 impl RouterConfig {
     /// The paper's router: hidden 256, top-3, dropout 0.15.
     pub fn new(input: usize, groups: usize, experts: usize) -> Self {
-        RouterConfig { input, hidden: 256, groups, experts, top_k: 3, dropout: 0.15 }
+        RouterConfig { input, hidden: 256, groups, experts, top_k: 3, dropout: 0.15, sizes: Vec::new() }
+    }
+
+    /// The library size of every group.
+    pub fn group_sizes(&self) -> Vec<usize> {
+        if self.sizes.is_empty() {
+            vec![self.experts; self.groups]
+        } else {
+            self.sizes.clone()
+        }
+    }
+
+    fn outputs(&self) -> usize {
+        self.group_sizes().iter().sum()
+    }
+
+    /// Sets the per-group sizes (uniform ones are stored as `experts` alone).
+    pub fn set_sizes(&mut self, sizes: Vec<usize>) {
+        self.experts = sizes.iter().copied().max().unwrap_or(0);
+        self.sizes = if sizes.iter().all(|&s| s == self.experts) { Vec::new() } else { sizes };
     }
 }
 
@@ -79,7 +102,7 @@ impl Router {
         let mut rng = SplitMix64::new(seed);
         let l1 = Dense::init(&mut rng, cfg.input, cfg.hidden, dtype, device)?;
         let l2 = Dense::init(&mut rng, cfg.hidden, cfg.hidden, dtype, device)?;
-        let l3 = Dense::init(&mut rng, cfg.hidden, cfg.groups * cfg.experts, dtype, device)?;
+        let l3 = Dense::init(&mut rng, cfg.hidden, cfg.outputs(), dtype, device)?;
         Ok(Router { cfg, l1, l2, l3 })
     }
 
@@ -87,7 +110,7 @@ impl Router {
     pub fn load(vb: VarBuilder, cfg: RouterConfig) -> Result<Self> {
         let l1 = Dense::load(vb.pp("l1"), cfg.input, cfg.hidden)?;
         let l2 = Dense::load(vb.pp("l2"), cfg.hidden, cfg.hidden)?;
-        let l3 = Dense::load(vb.pp("l3"), cfg.hidden, cfg.groups * cfg.experts)?;
+        let l3 = Dense::load(vb.pp("l3"), cfg.hidden, cfg.outputs())?;
         Ok(Router { cfg, l1, l2, l3 })
     }
 
@@ -115,7 +138,7 @@ impl Router {
     /// `dropout` holds a generator (training).
     pub fn forward(&self, r: &Tensor, dropout: Option<&mut SplitMix64>) -> Result<Tensor> {
         let s = self.scores(r)?;
-        let mut c = top_k_per_group(&s, self.cfg.groups, self.cfg.top_k)?;
+        let mut c = top_k_sizes(&s, &self.cfg.group_sizes(), self.cfg.top_k)?;
         if let Some(rng) = dropout {
             let p = self.cfg.dropout;
             if p > 0.0 {
@@ -141,17 +164,50 @@ impl Router {
     }
 
     /// Grow every group by one expert: the last layer gains one zero row (and zero bias)
-    /// at the end of each group; old rows are copied.
+    /// at the end of each group; old rows are copied, so old scores are unchanged.
     pub fn grow(&mut self) -> Result<()> {
-        let (m, d, h) = (self.cfg.groups, self.cfg.experts, self.cfg.hidden);
-        let w = self.l3.weight.as_tensor().detach().reshape((m, d, h))?; // (M, D, hidden)
-        let zw = Tensor::zeros((m, 1, h), w.dtype(), w.device())?;
-        let w = Tensor::cat(&[&w, &zw], 1)?.reshape((m * (d + 1), h))?; // (M·(D+1), hidden)
-        let b = self.l3.bias.as_tensor().detach().reshape((m, d))?;
-        let zb = Tensor::zeros((m, 1), b.dtype(), b.device())?;
-        let b = Tensor::cat(&[&b, &zb], 1)?.reshape(m * (d + 1))?;
+        let sizes = self.cfg.group_sizes();
+        let w = self.l3.weight.as_tensor().detach();
+        let b = self.l3.bias.as_tensor().detach().unsqueeze(1)?;
+        let (mut ws, mut bs, mut at) = (Vec::new(), Vec::new(), 0);
+        for &n in &sizes {
+            ws.push(w.narrow(0, at, n)?);
+            ws.push(w.narrow(0, 0, 1)?.zeros_like()?);
+            bs.push(b.narrow(0, at, n)?);
+            bs.push(b.narrow(0, 0, 1)?.zeros_like()?);
+            at += n;
+        }
+        let w = Tensor::cat(&ws, 0)?;
+        let b = Tensor::cat(&bs, 0)?.squeeze(1)?;
         self.l3 = Dense { weight: Var::from_tensor(&w)?, bias: Var::from_tensor(&b)? };
-        self.cfg.experts = d + 1;
+        self.cfg.set_sizes(sizes.iter().map(|n| n + 1).collect());
+        Ok(())
+    }
+
+    /// Pruning: removes the outputs of experts `removed` (indices within `group`).
+    pub fn prune(&mut self, group: usize, removed: &[usize]) -> Result<()> {
+        let mut sizes = self.cfg.group_sizes();
+        if group >= sizes.len() {
+            return Err(shape_err("router prune", format!("group {group} of {}", sizes.len())));
+        }
+        if let Some(&j) = removed.iter().find(|&&j| j >= sizes[group]) {
+            return Err(shape_err("router prune", format!("expert {j} of a group of {}", sizes[group])));
+        }
+        let offset: usize = sizes[..group].iter().sum();
+        let keep: Vec<u32> = (0..self.cfg.outputs())
+            .filter(|&o| !(o >= offset && o < offset + sizes[group] && removed.contains(&(o - offset))))
+            .map(|o| o as u32)
+            .collect();
+        let n = keep.len();
+        let idx = Tensor::from_vec(keep, n, self.l3.weight.device())?;
+        let w = self.l3.weight.as_tensor().detach().index_select(&idx, 0)?;
+        let b = self.l3.bias.as_tensor().detach().index_select(&idx, 0)?;
+        self.l3 = Dense { weight: Var::from_tensor(&w)?, bias: Var::from_tensor(&b)? };
+        let mut uniq = removed.to_vec();
+        uniq.sort_unstable();
+        uniq.dedup();
+        sizes[group] -= uniq.len();
+        self.cfg.set_sizes(sizes);
         Ok(())
     }
 }
@@ -160,27 +216,37 @@ impl Router {
 /// index), zero the rest. s (B, M·D) → (B, M·D). The mask is a constant, so the kept
 /// values carry their gradient.
 pub fn top_k_per_group(s: &Tensor, groups: usize, k: usize) -> Result<Tensor> {
-    let (b, cols) = s.dims2()?;
+    let (_, cols) = s.dims2()?;
     if groups == 0 || !cols.is_multiple_of(groups) {
         return Err(shape_err("top_k", format!("{cols} coefficients do not split into {groups} groups")));
     }
-    let d = cols / groups;
-    if k >= d {
+    top_k_sizes(s, &vec![cols / groups; groups], k)
+}
+
+/// [`top_k_per_group`] for groups of the given sizes (blocks one after another).
+pub fn top_k_sizes(s: &Tensor, sizes: &[usize], k: usize) -> Result<Tensor> {
+    let (b, cols) = s.dims2()?;
+    if sizes.iter().sum::<usize>() != cols {
+        return Err(shape_err("top_k", format!("{cols} coefficients are not groups of {sizes:?}")));
+    }
+    if sizes.iter().all(|&d| k >= d) {
         return Ok(s.clone());
     }
     let vals: Vec<Vec<f64>> = s.detach().to_dtype(DType::F64)?.to_vec2()?;
     let mut mask = vec![0f64; b * cols];
-    let mut idx: Vec<usize> = Vec::with_capacity(d);
+    let mut idx: Vec<usize> = Vec::new();
     for (row, v) in vals.iter().enumerate() {
-        for g in 0..groups {
-            let group = &v[g * d..(g + 1) * d];
+        let mut at = 0;
+        for &d in sizes {
+            let group = &v[at..at + d];
             idx.clear();
             idx.extend(0..d);
             // Descending value; equal values keep ascending index (stable sort).
             idx.sort_by(|&i, &j| group[j].total_cmp(&group[i]));
-            for &i in &idx[..k] {
-                mask[row * cols + g * d + i] = 1.0;
+            for &i in &idx[..k.min(d)] {
+                mask[row * cols + at + i] = 1.0;
             }
+            at += d;
         }
     }
     let mask = Tensor::from_vec(mask, (b, cols), s.device())?.to_dtype(s.dtype())?;

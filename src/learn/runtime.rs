@@ -75,6 +75,7 @@ impl PolicyRuntime {
                 method: "pretrained".into(),
                 policy: pc.policy.clone(),
                 experts: 0,
+                experts_per_group: Vec::new(),
                 router: None,
                 oracle: false,
                 fixed_coefficients: false,

@@ -152,6 +152,12 @@ struct LifelongArgs {
     replay_ratio: f64,
     #[arg(long, default_value_t = 10)]
     replay_epochs: usize,
+    /// Pruning threshold ξ on the accumulated coefficient (the paper: 0.01); default: no pruning
+    #[arg(long)]
+    prune_threshold: Option<f64>,
+    /// Prune every this many tasks (the paper: 10 in its 30-task run)
+    #[arg(long, default_value_t = 1)]
+    prune_every: usize,
     /// ER: fraction of each task's windows kept
     #[arg(long, default_value_t = 0.2)]
     er_fraction: f64,
@@ -241,6 +247,8 @@ fn lifelong_cmd(a: LifelongArgs) -> anyhow::Result<PathBuf> {
     c.ewc_gamma = a.ewc_gamma;
     c.ewc_lambda = a.ewc_lambda;
     c.tap_block = a.tap_block;
+    c.prune_threshold = a.prune_threshold;
+    c.prune_every = a.prune_every;
     let manifest = a.data.manifest(true)?;
     if a.selection == Selection::ClosedLoop && a.sim.is_none() {
         return Err(UsageError("--selection closed-loop needs --sim (the evaluator, tools/dmpel-sim)".into()).into());
