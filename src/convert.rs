@@ -12,6 +12,7 @@ use crate::format::meta;
 use crate::format::reader::PreparedFile;
 use crate::format::writer::{PreparedWriter, WriteError, WriterOptions};
 use crate::libero::{self, LiberoError};
+use crate::lerobot::{self, LeRobotError, LeRobotVersion, MapRule};
 
 /// The input formats `convert` reads. A closed enum: adding one is a compile error at
 /// every place that must handle it.
@@ -19,29 +20,60 @@ use crate::libero::{self, LiberoError};
 pub enum SourceFormat {
     /// One LIBERO HDF5 demonstration file per task.
     LiberoHdf5,
+    /// A LeRobot dataset folder (one output per task).
+    LeRobot(LeRobotVersion),
 }
 
 impl SourceFormat {
-    /// The format of a path, from its name; `None` when it is not an input.
-    pub fn detect(path: &Path) -> Option<SourceFormat> {
-        match path.extension().and_then(|e| e.to_str()) {
+    /// The format of a path: a LeRobot dataset folder (or hub cache folder) from its
+    /// `meta/info.json`, a LIBERO file from its extension; `None` when it is not an input.
+    /// A LeRobot folder of a version this tool does not read is an error.
+    pub fn detect(path: &Path) -> Result<Option<SourceFormat>, ConvertError> {
+        if path.is_dir() {
+            return match lerobot::dataset_root(path) {
+                Some(root) => Ok(Some(SourceFormat::LeRobot(lerobot::detect_version(&root)?))),
+                None => Ok(None),
+            };
+        }
+        Ok(match path.extension().and_then(|e| e.to_str()) {
             Some("hdf5" | "h5") => Some(SourceFormat::LiberoHdf5),
             _ => None,
-        }
+        })
     }
 
     pub fn name(self) -> &'static str {
         match self {
             SourceFormat::LiberoHdf5 => "libero_hdf5",
+            SourceFormat::LeRobot(LeRobotVersion::V2_0) => "lerobot_v2.0",
+            SourceFormat::LeRobot(LeRobotVersion::V2_1) => "lerobot_v2.1",
+            SourceFormat::LeRobot(LeRobotVersion::V3_0) => "lerobot_v3.0",
         }
     }
 }
 
-#[derive(Clone, Debug, Default)]
+#[derive(Clone, Debug)]
 pub struct ConvertOptions {
     pub writer: WriterOptions,
     /// Replace an existing output that was converted from a different source.
     pub overwrite: bool,
+    /// LeRobot: feature mapping rules, applied in order.
+    pub map_rules: Vec<MapRule>,
+    /// LeRobot: a frame serves a timestamp when within this many seconds of it.
+    pub video_tolerance_s: f64,
+    /// LeRobot: FFmpeg decoding threads per camera (0: FFmpeg decides).
+    pub decode_threads: usize,
+}
+
+impl Default for ConvertOptions {
+    fn default() -> Self {
+        ConvertOptions {
+            writer: WriterOptions::default(),
+            overwrite: false,
+            map_rules: Vec::new(),
+            video_tolerance_s: 1e-4,
+            decode_threads: 0,
+        }
+    }
 }
 
 #[derive(Debug)]
@@ -52,6 +84,8 @@ pub enum Outcome {
         steps: usize,
         input_bytes: u64,
         output_bytes: u64,
+        /// Episodes left out, one message each (file, episode, why).
+        skipped: Vec<String>,
     },
     /// The output exists and was converted from this very source by this format version.
     UpToDate {
@@ -63,6 +97,10 @@ pub enum Outcome {
 pub enum ConvertError {
     #[error(transparent)]
     Libero(#[from] LiberoError),
+    #[error(transparent)]
+    LeRobot(#[from] LeRobotError),
+    #[error("{0}: every episode failed; first: {1}")]
+    AllEpisodesFailed(PathBuf, String),
     #[error("{0}: cannot read: {1}")]
     Read(PathBuf, std::io::Error),
     #[error("{0}: cannot write: {1}")]
@@ -103,8 +141,12 @@ pub fn convert_file(
     opts: &ConvertOptions,
     progress: &(dyn Fn(u64) + Sync),
 ) -> Result<Outcome, ConvertError> {
-    match SourceFormat::detect(input) {
+    match SourceFormat::detect(input)? {
         Some(SourceFormat::LiberoHdf5) | None => convert_libero(input, out_dir, opts, progress),
+        Some(SourceFormat::LeRobot(_)) => Err(ConvertError::LeRobot(LeRobotError::Usage(format!(
+            "{}: is a LeRobot dataset; it converts task by task (lerobot_tasks, convert_lerobot_task)",
+            input.display()
+        )))),
     }
 }
 
@@ -192,5 +234,12 @@ fn convert_libero(
     let output_bytes = f.metadata().map(|m| m.len()).unwrap_or(0);
     drop(f);
     tmp_path.persist(&output).map_err(|e| werr(e.error.to_string()))?;
-    Ok(Outcome::Written { output, episodes: plan.demos.len(), steps, input_bytes: plan.data_bytes, output_bytes })
+    Ok(Outcome::Written {
+        output,
+        episodes: plan.demos.len(),
+        steps,
+        input_bytes: plan.data_bytes,
+        output_bytes,
+        skipped: Vec::new(),
+    })
 }

@@ -6,4 +6,5 @@ pub mod convert;
 pub mod embed;
 pub mod format;
 pub mod learn;
+pub mod lerobot;
 pub mod libero;

@@ -35,6 +35,13 @@ pub mod meta {
     pub const HDF5_DATA_ATTRS: &str = "hdf5.data_attrs";
     /// Attributes of the source's root group, when it has any.
     pub const HDF5_ROOT_ATTRS: &str = "hdf5.root_attrs";
+    /// `json`: a LeRobot source's `meta/info.json`, verbatim.
+    pub const LEROBOT_INFO: &str = "lerobot.info";
+    /// `json`: a LeRobot source's statistics (`meta/stats.json`, or for v2.1 the
+    /// `episodes_stats.jsonl` entries of the file's episodes as a list).
+    pub const LEROBOT_STATS: &str = "lerobot.stats";
+    /// `json`: the source files a LeRobot output was converted from, `[{path, bytes, sha256}]`.
+    pub const LEROBOT_FILES: &str = "lerobot.files";
 }
 
 /// Gap between the end of one episode and the start of the next on the timeline.
