@@ -11,8 +11,8 @@ use crate::format::attrs::{Attr, AttrMap};
 use crate::format::meta;
 use crate::format::reader::PreparedFile;
 use crate::format::writer::{PreparedWriter, WriteError, WriterOptions};
-use crate::libero::{self, LiberoError};
 use crate::lerobot::{self, LeRobotError, LeRobotVersion, MapRule};
+use crate::libero::{self, LiberoError};
 
 /// The input formats `convert` reads. A closed enum: adding one is a compile error at
 /// every place that must handle it.
@@ -88,9 +88,7 @@ pub enum Outcome {
         skipped: Vec<String>,
     },
     /// The output exists and was converted from this very source by this format version.
-    UpToDate {
-        output: PathBuf,
-    },
+    UpToDate { output: PathBuf },
 }
 
 #[derive(Debug, thiserror::Error)]

@@ -42,6 +42,30 @@ fn truth_frames(dataset: &Path, cam: &str, episode: i64) -> Vec<u8> {
     std::fs::read(format!("{}.truth/{cam}/episode_{episode:06}.rgb", dataset.display())).unwrap()
 }
 
+/// A whole video decoded by the ffmpeg CLI (the reference decoder) to rgb24.
+fn cli_frames(path: &Path) -> Vec<u8> {
+    let o = Command::new("ffmpeg")
+        .args(["-hide_banner", "-loglevel", "error", "-i"])
+        .arg(path)
+        .args(["-f", "rawvideo", "-pix_fmt", "rgb24", "-"])
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "ffmpeg: {}", String::from_utf8_lossy(&o.stderr));
+    o.stdout
+}
+
+/// The video file of an episode and the frame number of its first frame in it (the
+/// fixture packs 2 episodes per v3.0 file).
+fn video_of(dataset: &Path, truth: &Value, cam: &str, idx: i64) -> (PathBuf, usize) {
+    if truth["version"].as_str().unwrap().starts_with("v2") {
+        return (dataset.join(format!("videos/chunk-000/{cam}/episode_{idx:06}.mp4")), 0);
+    }
+    let file = idx / 2;
+    let eps = truth["episodes"].as_array().unwrap();
+    let offset = (file * 2..idx).map(|e| eps[e as usize]["length"].as_u64().unwrap() as usize).sum();
+    (dataset.join(format!("videos/{cam}/chunk-000/file-{file:03}.mp4")), offset)
+}
+
 fn stem(task: &str) -> String {
     dmpel::lerobot::task_file_stem(task)
 }
@@ -50,15 +74,17 @@ fn mean_abs_diff(a: &[u8], b: &[u8]) -> f64 {
     a.iter().zip(b).map(|(&x, &y)| (x as f64 - y as f64).abs()).sum::<f64>() / a.len() as f64
 }
 
-/// Every episode of every task output equals the source: vectors exactly, frames within
-/// codec tolerance, and each frame closer to its own source frame than to its neighbours
-/// (so frames are located by timestamp, none shifted).
+/// Every episode of every task output equals the source: vectors exactly; frames equal
+/// to what the ffmpeg CLI decodes from the same video, within codec tolerance of the
+/// frames before encoding, and each closer to its own source frame than to its
+/// neighbours (so frames are located by timestamp, none shifted).
 fn check_against_truth(out: &Path, dataset: &Path, truth: &Value, mapped: bool) {
     let eps = truth["episodes"].as_array().unwrap();
     let tasks = truth["tasks"].as_array().unwrap();
     let size = truth["size"].as_u64().unwrap() as usize;
     let frame = size * size * 3;
     let mut seen = 0;
+    let mut decoded: std::collections::BTreeMap<PathBuf, Vec<u8>> = Default::default();
     for task in tasks {
         let task = task.as_str().unwrap();
         let f = PreparedFile::open(out.join(format!("{}.mcap", stem(task)))).unwrap();
@@ -72,8 +98,18 @@ fn check_against_truth(out: &Path, dataset: &Path, truth: &Value, mapped: bool) 
             let n = e["length"].as_u64().unwrap() as usize;
             assert_eq!(f.episodes()[k].name, format!("episode_{idx:06}"));
             assert_eq!(f.episodes()[k].num_steps, n);
-            let state: Vec<f64> = e["observation.state"].as_array().unwrap().iter().flat_map(|r| r.as_array().unwrap().iter().map(|v| v.as_f64().unwrap())).collect();
-            let action: Vec<f64> = e["action"].as_array().unwrap().iter().flat_map(|r| r.as_array().unwrap().iter().map(|v| v.as_f64().unwrap())).collect();
+            let state: Vec<f64> = e["observation.state"]
+                .as_array()
+                .unwrap()
+                .iter()
+                .flat_map(|r| r.as_array().unwrap().iter().map(|v| v.as_f64().unwrap()))
+                .collect();
+            let action: Vec<f64> = e["action"]
+                .as_array()
+                .unwrap()
+                .iter()
+                .flat_map(|r| r.as_array().unwrap().iter().map(|v| v.as_f64().unwrap()))
+                .collect();
             let cols = |v: &[f64], w: usize, a: usize, b: usize| -> Vec<f64> {
                 v.chunks(w).flat_map(|r| r[a..b].to_vec()).collect()
             };
@@ -98,10 +134,17 @@ fn check_against_truth(out: &Path, dataset: &Path, truth: &Value, mapped: bool) 
                 assert_eq!((got.dtype, got.shape.clone()), (DType::Uint8, vec![n, size, size, 3]));
                 let want = truth_frames(dataset, cam, idx);
                 assert_eq!(want.len(), n * frame);
+                let (video, first) = video_of(dataset, truth, cam, idx);
+                let reference = decoded.entry(video.clone()).or_insert_with(|| cli_frames(&video));
+                assert!(
+                    got.data[..] == reference[first * frame..(first + n) * frame],
+                    "{key} episode {idx}: frames differ from the ffmpeg CLI's decoding of {}",
+                    video.display()
+                );
                 for i in 0..n {
                     let g = &got.data[i * frame..(i + 1) * frame];
                     let own = mean_abs_diff(g, &want[i * frame..(i + 1) * frame]);
-                    assert!(own < 6.0, "{key} episode {idx} frame {i}: mean abs error {own:.2}");
+                    assert!(own < 10.0, "{key} episode {idx} frame {i}: mean abs error {own:.2}");
                     for j in [i.wrapping_sub(1), i + 1] {
                         if j < n {
                             let other = mean_abs_diff(g, &want[j * frame..(j + 1) * frame]);
@@ -114,7 +157,8 @@ fn check_against_truth(out: &Path, dataset: &Path, truth: &Value, mapped: bool) 
         }
         // The source's metadata travels with the output.
         let info: Value = serde_json::from_str(&f.metadata("lerobot.info").unwrap()["json"]).unwrap();
-        let src: Value = serde_json::from_str(&std::fs::read_to_string(dataset.join("meta/info.json")).unwrap()).unwrap();
+        let src: Value =
+            serde_json::from_str(&std::fs::read_to_string(dataset.join("meta/info.json")).unwrap()).unwrap();
         assert_eq!(info, src);
         assert!(f.metadata("lerobot.stats").is_some());
         assert!(f.metadata("lerobot.files").unwrap()["json"].contains("meta/info.json"));
@@ -160,7 +204,10 @@ fn v21_h264_unmapped_keeps_lerobot_names() {
     check_against_truth(&out, &ds, &truth, false);
     let f = PreparedFile::open(out.join(format!("{}.mcap", stem(truth["tasks"][0].as_str().unwrap())))).unwrap();
     let topics: Vec<&str> = f.keys().iter().map(|k| k.topic.as_str()).collect();
-    assert_eq!(topics, ["/observation_images_image", "/observation_images_wrist_image", "/observation_state", "/action"]);
+    assert_eq!(
+        topics,
+        ["/action", "/observation_images_image", "/observation_images_wrist_image", "/observation_state"]
+    );
     assert_eq!(f.info()["source_format"], "lerobot_v2.1");
     // v2.1 keeps the per-episode stats of its episodes
     let stats: Value = serde_json::from_str(&f.metadata("lerobot.stats").unwrap()["json"]).unwrap();
@@ -214,7 +261,10 @@ fn bad_episodes_are_skipped_with_exit_code_3() {
     assert!(err.contains(&format!("{}: episode 1: video ends at", vid(1, CAMERAS[1]).display())), "{err}");
     assert!(err.contains("shorter than the episode"), "{err}");
     assert!(err.contains(&format!("{}: episode 2: cannot open as video", vid(2, CAMERAS[0]).display())), "{err}");
-    assert!(err.contains("episode_000003.parquet: episode 3: has 10 rows, the episodes metadata says length 11"), "{err}");
+    assert!(
+        err.contains("episode_000003.parquet: episode 3: has 10 rows, the episodes metadata says length 11"),
+        "{err}"
+    );
     // the other episodes (4 and 5) are converted, and each output validates
     let mut written = 0;
     for t in truth["tasks"].as_array().unwrap() {
@@ -239,7 +289,11 @@ fn bad_meta_files_and_versions_are_refused() {
     write(&info_path, &info.replace("\"v3.0\"", "\"v1.6\""));
     let o = run(&["convert", ds.to_str().unwrap(), "-o", out.to_str().unwrap()]);
     assert_eq!(o.status.code(), Some(1));
-    assert!(stderr(&o).contains(&format!("{}: codebase_version `v1.6` is not supported", info_path.display())), "{}", stderr(&o));
+    assert!(
+        stderr(&o).contains(&format!("{}: codebase_version `v1.6` is not supported", info_path.display())),
+        "{}",
+        stderr(&o)
+    );
 
     write(&info_path, &info);
     std::fs::rename(ds.join("meta/tasks.parquet"), dir.path().join("tasks.parquet")).unwrap();

@@ -44,16 +44,17 @@ pub struct TaskJob {
 
 /// SHA-256 of source files, computed once per file.
 #[derive(Debug, Default)]
-pub struct HashCache(Mutex<BTreeMap<PathBuf, Result<(u64, String), String>>>);
+pub struct HashCache(Mutex<BTreeMap<PathBuf, Hashed>>);
+
+/// A file's (bytes, SHA-256), or why it could not be read.
+type Hashed = Result<(u64, String), String>;
 
 impl HashCache {
-    fn get(&self, path: &Path) -> Result<(u64, String), String> {
+    fn get(&self, path: &Path) -> Hashed {
         if let Some(v) = self.0.lock().ok().and_then(|m| m.get(path).cloned()) {
             return v;
         }
-        let r = std::fs::metadata(path)
-            .and_then(|m| Ok((m.len(), sha256_file(path)?)))
-            .map_err(|e| e.to_string());
+        let r = std::fs::metadata(path).and_then(|m| Ok((m.len(), sha256_file(path)?))).map_err(|e| e.to_string());
         if let Ok(mut m) = self.0.lock() {
             m.insert(path.to_path_buf(), r.clone());
         }
@@ -219,7 +220,10 @@ fn camera_stage(
         let e = &plan.episodes[i];
         let Ok(ts) = from_rows.recv() else { return };
         let out = ts.map(|ts| {
-            let (path, from) = e.videos.get(feature).ok_or_else(|| ep_err(&plan.root, e.index, format!("no video for `{feature}`")))?;
+            let (path, from) = e
+                .videos
+                .get(feature)
+                .ok_or_else(|| ep_err(&plan.root, e.index, format!("no video for `{feature}`")))?;
             if cursor.as_ref().is_none_or(|c| c.path() != path.as_path()) {
                 cursor = None;
                 if !path.is_file() {
@@ -277,7 +281,9 @@ pub fn convert_task(
         .iter()
         .enumerate()
         .filter_map(|(k, s)| match s {
-            ChannelSource::Video { feature } => Some((k, feature.clone(), (plan.keys[k].shape[0], plan.keys[k].shape[1]))),
+            ChannelSource::Video { feature } => {
+                Some((k, feature.clone(), (plan.keys[k].shape[0], plan.keys[k].shape[1])))
+            }
             _ => None,
         })
         .collect();
@@ -326,12 +332,12 @@ pub fn convert_task(
                 continue;
             }
             let arrays: Vec<Array> = arrays.into_iter().flatten().collect();
-            writer
-                .write_episode(&format!("episode_{:06}", e.index), &episode_attrs(plan, e), &arrays)
-                .map_err(|e| match e {
+            writer.write_episode(&format!("episode_{:06}", e.index), &episode_attrs(plan, e), &arrays).map_err(
+                |e| match e {
                     WriteError::Data { key, msg } => werr(format!("{key}: {msg}")),
                     other => werr(other.to_string()),
-                })?;
+                },
+            )?;
             steps += e.length;
             written += 1;
             progress(e.length as u64);

@@ -124,9 +124,11 @@ pub struct MapRule {
 
 impl MapRule {
     pub fn parse(s: &str) -> Result<MapRule, String> {
-        let (target, rest) = s
-            .split_once('=')
-            .ok_or_else(|| format!("`{s}`: expected TARGET=SOURCE[START:END][:f64], e.g. obs/gripper_states=observation.state[6:8]:f64"))?;
+        let (target, rest) = s.split_once('=').ok_or_else(|| {
+            format!(
+                "`{s}`: expected TARGET=SOURCE[START:END][:f64], e.g. obs/gripper_states=observation.state[6:8]:f64"
+            )
+        })?;
         let (rest, cast) = match rest.rsplit_once(':') {
             Some((r, c)) if !c.contains(']') => {
                 let d = match c {
@@ -187,9 +189,19 @@ impl Preset {
 #[derive(Clone, Debug, PartialEq)]
 pub enum ChannelSource {
     /// Elements `start..end` of each row of a numeric column, cast to `KeySpec::dtype`.
-    Column { feature: String, dtype: DType, width: usize, start: usize, end: usize },
-    Video { feature: String },
-    Image { feature: String },
+    Column {
+        feature: String,
+        dtype: DType,
+        width: usize,
+        start: usize,
+        end: usize,
+    },
+    Video {
+        feature: String,
+    },
+    Image {
+        feature: String,
+    },
 }
 
 #[derive(Clone, Debug)]
@@ -401,7 +413,8 @@ pub fn plan(root: &Path, rules: &[MapRule]) -> Result<Plan, LeRobotError> {
             let mut t = BTreeMap::new();
             for v in read_jsonl(&tp)? {
                 let i = int_field(&v, "task_index", &tp, "a line")?;
-                let s = v.get("task").and_then(Value::as_str).ok_or_else(|| ferr(&tp, "a line has no string `task`"))?;
+                let s =
+                    v.get("task").and_then(Value::as_str).ok_or_else(|| ferr(&tp, "a line has no string `task`"))?;
                 t.insert(i, s.to_string());
             }
             meta_files.push(tp.clone());
@@ -484,7 +497,11 @@ pub fn plan(root: &Path, rules: &[MapRule]) -> Result<Plan, LeRobotError> {
                 })
                 .ok_or_else(|| ferr(&tp, "has no task text column (`task` or the pandas index)"))?;
             let t = table::read(&tp, Some(&["task_index", text_col.as_str()])).map_err(|m| ferr(&tp, m))?;
-            let idx = t.get("task_index").ok().and_then(Column::ints).ok_or_else(|| ferr(&tp, "`task_index` is not an integer column"))?;
+            let idx = t
+                .get("task_index")
+                .ok()
+                .and_then(Column::ints)
+                .ok_or_else(|| ferr(&tp, "`task_index` is not an integer column"))?;
             let Ok(Column::Str(texts)) = t.get(&text_col) else {
                 return Err(ferr(&tp, format!("column `{text_col}` is not a string column")));
             };
@@ -526,7 +543,10 @@ pub fn plan(root: &Path, rules: &[MapRule]) -> Result<Plan, LeRobotError> {
                 let refs: Vec<&str> = want.iter().map(String::as_str).collect();
                 let t = table::read(&f, Some(&refs)).map_err(|m| ferr(&f, m))?;
                 let ints = |c: &str| -> Result<Vec<i64>, LeRobotError> {
-                    t.get(c).ok().and_then(Column::ints).ok_or_else(|| ferr(&f, format!("column `{c}` is not integers")))
+                    t.get(c)
+                        .ok()
+                        .and_then(Column::ints)
+                        .ok_or_else(|| ferr(&f, format!("column `{c}` is not integers")))
                 };
                 let (ei, len, dc, dfi, from, to) = (
                     ints("episode_index")?,
@@ -561,7 +581,10 @@ pub fn plan(root: &Path, rules: &[MapRule]) -> Result<Plan, LeRobotError> {
                     if to[r] - from[r] != len[r] {
                         return Err(ferr(
                             &f,
-                            format!("{what}: dataset_from_index..dataset_to_index ({}..{}) disagrees with length {}", from[r], to[r], len[r]),
+                            format!(
+                                "{what}: dataset_from_index..dataset_to_index ({}..{}) disagrees with length {}",
+                                from[r], to[r], len[r]
+                            ),
                         ));
                     }
                     let data = fill_template(
@@ -641,7 +664,7 @@ fn collect_parquet(dir: &Path, out: &mut Vec<PathBuf>) -> Result<(), String> {
 type Mapped = (Vec<KeySpec>, Vec<ChannelSource>, Vec<String>);
 
 /// Output keys: first the mapped ones (in rule order), then every unmapped feature
-/// under its own LeRobot name (in info.json order). A feature used by a rule is not
+/// under its own LeRobot name (sorted by name). A feature used by a rule is not
 /// also written under its own name.
 fn map_features(features: &[Feature], rules: &[MapRule], info_path: &Path) -> Result<Mapped, LeRobotError> {
     let mut keys = Vec::new();
@@ -790,7 +813,14 @@ pub struct EpisodeRows {
     pub timestamps: Vec<f64>,
 }
 
-fn cast_rows(col: &Column, src_dt: DType, width: usize, start: usize, end: usize, out_dt: DType) -> Result<Array, String> {
+fn cast_rows(
+    col: &Column,
+    src_dt: DType,
+    width: usize,
+    start: usize,
+    end: usize,
+    out_dt: DType,
+) -> Result<Array, String> {
     let Column::Num { dtype, width: w, data } = col else {
         return Err(format!("is {}, info.json says {src_dt} ({width} values)", col.describe()));
     };
@@ -874,7 +904,8 @@ pub fn episode_rows(plan: &Plan, ep: &EpisodePlan, file: &DataFile) -> Result<Ep
                 let (h, w) = (spec.shape[0], spec.shape[1]);
                 let mut data = Vec::with_capacity(n * h * w * 3);
                 for (k, img) in b[lo..hi].iter().enumerate() {
-                    video::decode_image(img, h, w, &mut data).map_err(|m| format!("column `{feature}` row {k}: {m}"))?;
+                    video::decode_image(img, h, w, &mut data)
+                        .map_err(|m| format!("column `{feature}` row {k}: {m}"))?;
                 }
                 arrays.push(Some(Array::new(DType::Uint8, vec![n, h, w, 3], data)));
             }

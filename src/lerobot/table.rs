@@ -5,8 +5,7 @@ use std::path::Path;
 
 use arrow_array::cast::AsArray;
 use arrow_array::types::{
-    Float32Type, Float64Type, Int16Type, Int32Type, Int64Type, Int8Type, UInt16Type, UInt32Type, UInt64Type,
-    UInt8Type,
+    Float32Type, Float64Type, Int16Type, Int32Type, Int64Type, Int8Type, UInt16Type, UInt32Type, UInt64Type, UInt8Type,
 };
 use arrow_array::{Array as _, ArrayRef};
 use arrow_schema::DataType;
@@ -20,7 +19,11 @@ use crate::format::dtype::DType;
 pub enum Column {
     /// Numbers: `width` per row (1 for a scalar column, the list length for a list
     /// column), little-endian, row after row. Booleans are uint8 0/1.
-    Num { dtype: DType, width: usize, data: Vec<u8> },
+    Num {
+        dtype: DType,
+        width: usize,
+        data: Vec<u8>,
+    },
     Str(Vec<String>),
     StrList(Vec<Vec<String>>),
     /// Binary values, or the `bytes` field of a `{bytes, path}` struct (LeRobot's images).
@@ -56,9 +59,9 @@ impl Column {
     /// Float values of a scalar numeric column.
     pub fn floats(&self) -> Option<Vec<f64>> {
         match self {
-            Column::Num { dtype, width: 1, data } => Some(
-                crate::format::dtype::Array::new(*dtype, vec![data.len() / dtype.size()], data.clone()).to_f64(),
-            ),
+            Column::Num { dtype, width: 1, data } => {
+                Some(crate::format::dtype::Array::new(*dtype, vec![data.len() / dtype.size()], data.clone()).to_f64())
+            }
             _ => None,
         }
     }

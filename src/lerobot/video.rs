@@ -185,7 +185,13 @@ impl VideoCursor {
         Ok(())
     }
 
-    fn push_rgb(&mut self, frame: &ff::frame::Video, height: usize, width: usize, out: &mut Vec<u8>) -> Result<(), String> {
+    fn push_rgb(
+        &mut self,
+        frame: &ff::frame::Video,
+        height: usize,
+        width: usize,
+        out: &mut Vec<u8>,
+    ) -> Result<(), String> {
         let (w, h) = (frame.width() as usize, frame.height() as usize);
         if (h, w) != (height, width) {
             return Err(format!("frames are {h}x{w}, info.json says {height}x{width}"));

@@ -1,6 +1,7 @@
 """LeRobot conversions read by independent readers: rosbags and mcap-ros2-support see
 every vector exactly as the source parquet holds it (read here with pyarrow) and every
-camera frame close to the source frames (AV1 video, so within codec tolerance)."""
+camera frame close to the source frames (AV1 at LeRobot's crf 30, so within codec
+tolerance: mean absolute error under 10 of 255 per frame)."""
 
 import json
 
@@ -66,7 +67,7 @@ def check(stream, ds, truth, task):
             raw = (ds.parent / "ds.truth" / cam / f"episode_{e:06d}.rgb").read_bytes()
             want = np.frombuffer(raw, dtype=np.uint8).reshape(-1, size, size, 3).astype(np.int16)
             assert got.shape == want.shape
-            assert np.abs(got - want).mean(axis=(1, 2, 3)).max() < 6.0, f"episode {e} {cam}"
+            assert np.abs(got - want).mean(axis=(1, 2, 3)).max() < 10.0, f"episode {e} {cam}"
 
 
 def test_rosbags_reads_lerobot_output(lerobot_converted):

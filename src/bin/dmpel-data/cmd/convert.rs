@@ -198,12 +198,7 @@ pub fn run(a: Args) -> anyhow::Result<Outcome> {
     }
     let secs = started.elapsed().as_secs_f64();
     if jobs.len() > 1 {
-        println!(
-            "converted {} of {} files, {:.1} MiB in {secs:.1} s",
-            ok_outputs,
-            jobs.len(),
-            mib(total_in)
-        );
+        println!("converted {} of {} files, {:.1} MiB in {secs:.1} s", ok_outputs, jobs.len(), mib(total_in));
     }
     if failed.is_empty() && skipped_episodes == 0 {
         Ok(Outcome::Ok)
