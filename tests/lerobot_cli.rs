@@ -23,6 +23,17 @@ fn python() -> PathBuf {
 
 /// Writes a fixture dataset at `dir/name` and returns (dataset, truth).
 fn fixture(dir: &Path, name: &str, version: &str, codec: &str, episodes: usize) -> (PathBuf, Value) {
+    fixture_with(dir, name, version, codec, episodes, &[])
+}
+
+fn fixture_with(
+    dir: &Path,
+    name: &str,
+    version: &str,
+    codec: &str,
+    episodes: usize,
+    extra: &[&str],
+) -> (PathBuf, Value) {
     let out = dir.join(name);
     let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("tools/py/lerobot_fixture.py");
     let o = Command::new(python())
@@ -30,6 +41,7 @@ fn fixture(dir: &Path, name: &str, version: &str, codec: &str, episodes: usize) 
         .arg(&out)
         .args(["--version", version, "--codec", codec, "--episodes", &episodes.to_string(), "--steps", "10"])
         .args(["--size", "64", "--per-file", "2"])
+        .args(extra)
         .output()
         .unwrap();
     assert!(o.status.success(), "fixture writer failed: {}", String::from_utf8_lossy(&o.stderr));
@@ -195,19 +207,30 @@ fn v3_av1_with_the_libero_mapping_matches_the_source() {
 }
 
 #[test]
-fn v21_h264_unmapped_keeps_lerobot_names() {
+fn v21_h264_unmapped_keeps_lerobot_names_and_parquet_images() {
     let dir = tempfile::tempdir().unwrap();
-    let (ds, truth) = fixture(dir.path(), "v21", "v2.1", "h264", 3);
+    let (ds, truth) = fixture_with(dir.path(), "v21", "v2.1", "h264", 3, &["--image-feature"]);
     let out = dir.path().join("prepared");
     let o = run(&["convert", ds.to_str().unwrap(), "-o", out.to_str().unwrap()]);
     assert!(o.status.success(), "{}", stderr(&o));
     check_against_truth(&out, &ds, &truth, false);
     let f = PreparedFile::open(out.join(format!("{}.mcap", stem(truth["tasks"][0].as_str().unwrap())))).unwrap();
     let topics: Vec<&str> = f.keys().iter().map(|k| k.topic.as_str()).collect();
-    assert_eq!(
-        topics,
-        ["/action", "/observation_images_image", "/observation_images_wrist_image", "/observation_state"]
-    );
+    let want = ["/action", "/observation_images_image", "/observation_images_top", "/observation_images_wrist_image"];
+    assert_eq!(topics[..4], want);
+    assert_eq!(topics[4..], ["/observation_state"]);
+    // `image` features (PNG in the parquet) are lossless: exactly the source frames
+    let mut checked = 0;
+    for t in truth["tasks"].as_array().unwrap() {
+        let f = PreparedFile::open(out.join(format!("{}.mcap", stem(t.as_str().unwrap())))).unwrap();
+        for (k, e) in f.episodes().iter().enumerate() {
+            let idx: i64 = e.name.trim_start_matches("episode_").parse().unwrap();
+            let got = f.read_channel(k, "observation.images.top").unwrap();
+            assert!(got.data == truth_frames(&ds, "observation.images.top", idx), "episode {idx}");
+            checked += 1;
+        }
+    }
+    assert_eq!(checked, 3);
     assert_eq!(f.info()["source_format"], "lerobot_v2.1");
     // v2.1 keeps the per-episode stats of its episodes
     let stats: Value = serde_json::from_str(&f.metadata("lerobot.stats").unwrap()["json"]).unwrap();

@@ -18,7 +18,9 @@ import argparse
 import json
 import os
 import shutil
+import struct
 import subprocess
+import zlib
 from pathlib import Path
 
 import numpy as np
@@ -54,6 +56,21 @@ def frames(steps, size, seed, phase):
     return out
 
 
+IMAGE_KEY = "observation.images.top"
+
+
+def png(rgb):
+    """PNG bytes of one (H, W, 3) uint8 frame (lossless; what HF datasets' Image stores)."""
+    h, w, _ = rgb.shape
+    raw = b"".join(b"\x00" + rgb[y].tobytes() for y in range(h))
+
+    def chunk(kind, data):
+        return struct.pack(">I", len(data)) + kind + data + struct.pack(">I", zlib.crc32(kind + data) & 0xFFFFFFFF)
+
+    ihdr = struct.pack(">IIBBBBB", w, h, 8, 2, 0, 0, 0)
+    return b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", ihdr) + chunk(b"IDAT", zlib.compress(raw, 6)) + chunk(b"IEND", b"")
+
+
 def encode(path, rgb, fps, codec):
     """Encodes (n, H, W, 3) uint8 frames with the ffmpeg CLI, LeRobot's settings
     (yuv420p, GOP 2; crf 30 for AV1)."""
@@ -76,7 +93,7 @@ def vector_type(n, fixed):
     return pa.list_(pa.float32(), n) if fixed else pa.list_(pa.float32())
 
 
-def features(size, fps, codec):
+def features(size, fps, codec, image_feature=False):
     video = {
         "dtype": "video",
         "shape": [size, size, 3],
@@ -93,6 +110,8 @@ def features(size, fps, codec):
         },
     }
     f = {cam: video for cam in CAMERAS}
+    if image_feature:
+        f[IMAGE_KEY] = {"dtype": "image", "shape": [size, size, 3], "names": ["height", "width", "channel"]}
     f["observation.state"] = {"dtype": "float32", "shape": [8], "names": STATE_NAMES}
     f["action"] = {"dtype": "float32", "shape": [7], "names": ACTION_NAMES}
     for k in ["timestamp"]:
@@ -114,7 +133,9 @@ def stats_of(a):
     }
 
 
-def write_fixture(out, version="v3.0", codec="av1", episodes=4, steps=12, size=64, fps=10, per_file=None, seed=0):
+def write_fixture(
+    out, version="v3.0", codec="av1", episodes=4, steps=12, size=64, fps=10, per_file=None, seed=0, image_feature=False
+):
     """Writes the dataset under `out` and the truth under `out.truth`; returns the truth."""
     out = Path(out)
     truth_dir = Path(str(out) + ".truth")
@@ -131,6 +152,8 @@ def write_fixture(out, version="v3.0", codec="av1", episodes=4, steps=12, size=6
         state = rng.normal(size=(n, 8)).astype(np.float32)
         action = rng.uniform(-1, 1, size=(n, 7)).astype(np.float32)
         cams = {cam: frames(n, size, seed * 100 + e * 10 + c, phase=0.5 * c + e) for c, cam in enumerate(CAMERAS)}
+        if image_feature:
+            cams[IMAGE_KEY] = frames(n, size, seed * 100 + e * 10 + 7, phase=2.0 + e)
         eps.append(dict(index=e, from_index=index, n=n, task_index=task_index, state=state, action=action, cams=cams))
         index += n
     for ep in eps:
@@ -143,6 +166,7 @@ def write_fixture(out, version="v3.0", codec="av1", episodes=4, steps=12, size=6
         "fps": fps,
         "size": size,
         "cameras": CAMERAS,
+        "image_feature": IMAGE_KEY if image_feature else None,
         "tasks": TASKS,
         "episodes": [
             {
@@ -167,7 +191,7 @@ def write_fixture(out, version="v3.0", codec="av1", episodes=4, steps=12, size=6
         "chunks_size": 1000,
         "fps": fps,
         "splits": {"train": f"0:{episodes}"},
-        "features": features(size, fps, codec),
+        "features": features(size, fps, codec, image_feature),
         # Newer LeRobot writers add keys; readers must tolerate them.
         "fixture_extra_key": {"written_by": "tools/py/lerobot_fixture.py"},
     }
@@ -190,8 +214,13 @@ def rows_table(eps, fps, fixed):
         cols["episode_index"] += [ep["index"]] * n
         cols["index"] += list(range(ep["from_index"], ep["from_index"] + n))
         cols["task_index"] += [ep["task_index"]] * n
+    extra = {}
+    if IMAGE_KEY in eps[0]["cams"]:
+        images = [{"bytes": png(f), "path": None} for ep in eps for f in ep["cams"][IMAGE_KEY]]
+        extra[IMAGE_KEY] = pa.array(images, pa.struct([("bytes", pa.binary()), ("path", pa.string())]))
     return pa.table(
         {
+            **extra,
             "observation.state": pa.array([s.tolist() for s in cols["observation.state"]], vector_type(8, fixed)),
             "action": pa.array([a.tolist() for a in cols["action"]], vector_type(7, fixed)),
             "timestamp": pa.array(cols["timestamp"], pa.float32()),
@@ -226,7 +255,8 @@ def write_v2(out, info, eps):
         p = out / "data" / "chunk-000" / f"episode_{ep['index']:06d}.parquet"
         p.parent.mkdir(parents=True, exist_ok=True)
         pq.write_table(rows_table([ep], fps, fixed=True), p)
-        for cam, rgb in ep["cams"].items():
+        for cam in CAMERAS:
+            rgb = ep["cams"][cam]
             encode(out / "videos" / "chunk-000" / cam / f"episode_{ep['index']:06d}.mp4", rgb, fps, codec)
 
 
@@ -316,8 +346,9 @@ def main():
     ap.add_argument("--fps", type=int, default=10)
     ap.add_argument("--per-file", type=int, default=None, help="v3.0: episodes per data/video file")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--image-feature", action="store_true", help=f"add `{IMAGE_KEY}`, PNG images in the parquet")
     a = ap.parse_args()
-    write_fixture(a.out, a.version, a.codec, a.episodes, a.steps, a.size, a.fps, a.per_file, a.seed)
+    write_fixture(a.out, a.version, a.codec, a.episodes, a.steps, a.size, a.fps, a.per_file, a.seed, a.image_feature)
 
 
 if __name__ == "__main__":
