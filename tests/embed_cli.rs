@@ -382,3 +382,35 @@ fn weights_are_found_in_the_hugging_face_cache() {
     let w = repo.join("snapshots").join("0123abcd").join("model.safetensors");
     assert_eq!(f.record()["weights_sha256"], dmpel::convert::sha256_file(&w).unwrap());
 }
+
+/// A LeRobot dataset (v3.0, AV1) converted with the LIBERO mapping caches like a LIBERO
+/// file: same topics, one embedding per frame, no flip (LeRobot frames are top-row-first).
+#[test]
+fn lerobot_outputs_cache_unchanged() {
+    let tmp = tempfile::tempdir().unwrap();
+    let weights = write_weights(&tmp.path().join("clip"), &tiny_config(), 1);
+    let ds = tmp.path().join("ds");
+    let o = std::process::Command::new(Path::new(env!("CARGO_MANIFEST_DIR")).join("tools/.venv-test/bin/python"))
+        .arg(Path::new(env!("CARGO_MANIFEST_DIR")).join("tools/py/lerobot_fixture.py"))
+        .arg(&ds)
+        .args(["--version", "v3.0", "--codec", "av1", "--episodes", "2", "--steps", "4", "--size", "64"])
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let out = tmp.path().join("prepared");
+    let o = run(&["convert", s(&ds), "-o", s(&out), "--preset", "libero"]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let p = out.join("put_the_black_bowl_on_the_plate.mcap");
+    let o = run(&["cache-embeddings", s(&p), "--weights", s(&weights)]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let f = CacheFile::open(p.with_file_name("put_the_black_bowl_on_the_plate.clip.mcap")).unwrap();
+    assert_eq!(f.topics(), ["/embed/instruction", "/embed/obs/agentview_rgb", "/embed/obs/eye_in_hand_rgb"]);
+    let src = PreparedFile::open(&p).unwrap();
+    for (ep, info) in src.episodes().iter().enumerate() {
+        let (shape, v) = f.read(ep, "/embed/obs/eye_in_hand_rgb").unwrap();
+        assert_eq!(shape, vec![info.num_steps, 32]);
+        assert!(v.iter().all(|x| x.is_finite()));
+    }
+    assert_eq!(f.record()["image_flip"], "none");
+    assert_eq!(f.record()["instruction"], "put the black bowl on the plate");
+}

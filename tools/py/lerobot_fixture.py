@@ -9,6 +9,8 @@ value and each episode's task.
 
     python tools/py/lerobot_fixture.py OUT --version v3.0 --codec av1 --episodes 4 --steps 12
 
+(SVT-AV1 needs frames of at least 64x64.)
+
 The content is synthetic but video-like: a smooth textured scene with objects moving
 several pixels per frame, so a decoded frame is much closer to its own source frame
 than to its neighbours (the tests use this to check frames are located by timestamp).
