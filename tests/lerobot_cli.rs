@@ -339,4 +339,6 @@ fn bad_meta_files_and_versions_are_refused() {
     write(&hub.join("refs/main"), "abc123");
     let o = run(&["convert", hub.to_str().unwrap(), "-o", out.to_str().unwrap()]);
     assert!(o.status.success(), "{}", stderr(&o));
+    let f = PreparedFile::open(out.join("put_the_black_bowl_on_the_plate.mcap")).unwrap();
+    assert_eq!(f.info()["source_file"], "datasets--org--name@abc123");
 }

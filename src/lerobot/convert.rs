@@ -143,6 +143,17 @@ impl TaskJob {
     }
 }
 
+/// The dataset's folder name; for a hub cache snapshot, `datasets--org--name@<revision>`.
+fn dataset_name(root: &Path) -> String {
+    let name = |p: &Path| p.file_name().and_then(|s| s.to_str()).unwrap_or("").to_string();
+    match root.parent() {
+        Some(parent) if name(parent) == "snapshots" => {
+            format!("{}@{}", parent.parent().map(name).unwrap_or_default(), name(root))
+        }
+        _ => name(root),
+    }
+}
+
 fn ep_err(path: &Path, episode: i64, msg: impl Into<String>) -> String {
     LeRobotError::Episode { path: path.to_path_buf(), episode, msg: msg.into() }.to_string()
 }
@@ -348,15 +359,19 @@ pub fn convert_task(
         return Err(ConvertError::AllEpisodesFailed(output, skipped.first().cloned().unwrap_or_default()));
     }
     for (_, feature, _) in &cams {
-        let codec = serde_json::from_str::<serde_json::Value>(&plan.info_text)
-            .ok()
-            .and_then(|v| v.pointer(&format!("/features/{}/info/video.codec", feature.replace('/', "~1"))).cloned())
-            .and_then(|v| v.as_str().map(str::to_string))
+        // v3.0 and v2.1 say `info`, v2.0 `video_info`.
+        let info_json = serde_json::from_str::<serde_json::Value>(&plan.info_text).ok();
+        let codec = ["info", "video_info"]
+            .iter()
+            .find_map(|k| {
+                let ptr = format!("/features/{}/{k}/video.codec", feature.replace('~', "~0").replace('/', "~1"));
+                info_json.as_ref()?.pointer(&ptr)?.as_str().map(str::to_string)
+            })
             .unwrap_or_else(|| "unknown".into());
         codecs.insert(feature.clone(), codec);
     }
     let source_format = SourceFormat::LeRobot(plan.version);
-    let dataset_name = plan.root.file_name().and_then(|s| s.to_str()).unwrap_or("").to_string();
+    let dataset_name = dataset_name(&plan.root);
     let info = BTreeMap::from([
         ("source_format".to_string(), source_format.name().to_string()),
         ("source_file".to_string(), dataset_name),

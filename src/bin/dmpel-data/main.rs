@@ -20,7 +20,7 @@ struct Cli {
 
 #[derive(Subcommand)]
 enum Command {
-    /// Convert LIBERO HDF5 demonstration files into prepared MCAP files
+    /// Convert LIBERO HDF5 files and LeRobot datasets into prepared MCAP files
     Convert(cmd::convert::Args),
     /// Export prepared MCAP files back to LIBERO HDF5
     Export(cmd::export::Args),
