@@ -231,6 +231,23 @@ fn v21_h264_unmapped_keeps_lerobot_names_and_parquet_images() {
         }
     }
     assert_eq!(checked, 3);
+    // --keep-compressed: the same frames, carried as the PNG bytes stored
+    let kept = dir.path().join("kept");
+    let o = run(&["convert", ds.to_str().unwrap(), "-o", kept.to_str().unwrap(), "--keep-compressed"]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let t0 = format!("{}.mcap", stem(truth["tasks"][0].as_str().unwrap()));
+    let (a, b) = (PreparedFile::open(out.join(&t0)).unwrap(), PreparedFile::open(kept.join(&t0)).unwrap());
+    let k = b.key("observation.images.top").unwrap();
+    assert_eq!(k.message_kind().schema_name(), "sensor_msgs/msg/CompressedImage");
+    assert!(b.key("observation.images.image").unwrap().message_kind().schema_name().ends_with("/Image"));
+    for ep in 0..a.episodes().len() {
+        assert!(
+            a.read_channel(ep, "observation.images.top").unwrap()
+                == b.read_channel(ep, "observation.images.top").unwrap()
+        );
+    }
+    let v = run(&["validate", kept.to_str().unwrap()]);
+    assert!(v.status.success(), "{}{}", stdout(&v), stderr(&v));
     assert_eq!(f.info()["source_format"], "lerobot_v2.1");
     // v2.1 keeps the per-episode stats of its episodes
     let stats: Value = serde_json::from_str(&f.metadata("lerobot.stats").unwrap()["json"]).unwrap();

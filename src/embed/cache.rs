@@ -272,8 +272,7 @@ pub fn cache_file(
     let identity = encoder.identity(opts.image_size, opts.tap_block, opts.dtype);
     let output = out_dir.join(cache_name(prepared));
     let sha = crate::convert::sha256_file(prepared).map_err(|e| CacheError::Read(prepared.into(), e))?;
-    let cameras: Vec<KeySpec> =
-        file.keys().iter().filter(|k| k.message_kind() == MessageKind::Image).cloned().collect();
+    let cameras: Vec<KeySpec> = file.keys().iter().filter(|k| k.message_kind().is_camera()).cloned().collect();
     let frames_total: usize = file.episodes().iter().map(|e| e.num_steps).sum::<usize>() * cameras.len();
     if output.exists() {
         match check_cache_sha(prepared, &sha, &output, &identity) {

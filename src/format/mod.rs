@@ -4,6 +4,7 @@
 pub mod attrs;
 pub mod cdr;
 pub mod dtype;
+pub mod image;
 pub mod msgs;
 pub mod reader;
 pub mod writer;
@@ -66,18 +67,26 @@ pub struct KeySpec {
     pub dtype: DType,
     /// Shape of one step (the source shape without its leading step axis).
     pub shape: Vec<usize>,
+    /// Camera frames carried as the source's encoded images (`sensor_msgs/msg/CompressedImage`,
+    /// PNG or JPEG bytes as stored) instead of rgb8; readers decode them to `shape`.
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub compressed: bool,
 }
 
 impl KeySpec {
     pub fn new(key: &str, dtype: DType, shape: Vec<usize>) -> KeySpec {
-        KeySpec { key: key.to_string(), topic: topic_for_key(key), dtype, shape }
+        KeySpec { key: key.to_string(), topic: topic_for_key(key), dtype, shape, compressed: false }
     }
 
     /// How this key is carried: camera frames as images, the robot's joint and gripper
     /// vectors as joint states, everything else as typed arrays.
     pub fn message_kind(&self) -> MessageKind {
         if self.dtype == DType::Uint8 && self.shape.len() == 3 && self.shape[2] == 3 {
-            MessageKind::Image
+            if self.compressed {
+                MessageKind::CompressedImage
+            } else {
+                MessageKind::Image
+            }
         } else if self.dtype == DType::Float64
             && self.shape.len() == 1
             && joint_names(&self.key, self.shape[0]).is_some()
@@ -101,7 +110,7 @@ impl KeySpec {
 
     /// Whether the channel shares its chunks with the other low-dimensional channels.
     pub fn is_low_dim(&self) -> bool {
-        self.message_kind() != MessageKind::Image
+        !self.message_kind().is_camera()
     }
 }
 

@@ -31,6 +31,11 @@ uint32 step
 uint8[] data
 ";
 
+const COMPRESSED_IMAGE_DEF: &str = "std_msgs/Header header
+string format
+uint8[] data
+";
+
 const JOINT_STATE_DEF: &str = "std_msgs/Header header
 string[] name
 float64[] position
@@ -51,6 +56,9 @@ string attributes
 pub enum MessageKind {
     /// `sensor_msgs/msg/Image`, rgb8: one (H, W, 3) uint8 frame.
     Image,
+    /// `sensor_msgs/msg/CompressedImage`: one encoded frame (`png`, `jpeg`, `webp`) that
+    /// decodes to an (H, W, 3) uint8 frame.
+    CompressedImage,
     /// `sensor_msgs/msg/JointState`: a float64 vector in `position`.
     JointState,
     /// `dmpel_msgs/msg/<T>Array`: one row of a typed n-d array.
@@ -73,6 +81,7 @@ impl MessageKind {
     pub fn schema_name(self) -> String {
         match self {
             MessageKind::Image => "sensor_msgs/msg/Image".into(),
+            MessageKind::CompressedImage => "sensor_msgs/msg/CompressedImage".into(),
             MessageKind::JointState => "sensor_msgs/msg/JointState".into(),
             MessageKind::Array(d) => format!("dmpel_msgs/msg/{}Array", array_type_stem(d)),
             MessageKind::Float16Array => "dmpel_msgs/msg/Float16Array".into(),
@@ -83,6 +92,7 @@ impl MessageKind {
     pub fn from_schema_name(name: &str) -> Option<MessageKind> {
         match name {
             "sensor_msgs/msg/Image" => Some(MessageKind::Image),
+            "sensor_msgs/msg/CompressedImage" => Some(MessageKind::CompressedImage),
             "sensor_msgs/msg/JointState" => Some(MessageKind::JointState),
             "dmpel_msgs/msg/Episode" => Some(MessageKind::Episode),
             "dmpel_msgs/msg/Float16Array" => Some(MessageKind::Float16Array),
@@ -93,10 +103,16 @@ impl MessageKind {
         }
     }
 
+    /// Camera frames, raw or encoded.
+    pub fn is_camera(self) -> bool {
+        matches!(self, MessageKind::Image | MessageKind::CompressedImage)
+    }
+
     /// The full ros2msg definition, dependencies appended as ROS 2 bag writers do.
     pub fn schema_text(self) -> String {
         let main = match self {
             MessageKind::Image => IMAGE_DEF.to_string(),
+            MessageKind::CompressedImage => COMPRESSED_IMAGE_DEF.to_string(),
             MessageKind::JointState => JOINT_STATE_DEF.to_string(),
             MessageKind::Episode => EPISODE_DEF.to_string(),
             MessageKind::Float16Array => FLOAT16_ARRAY_DEF.to_string(),
@@ -156,6 +172,27 @@ pub fn encode_image(stamp_ns: u64, frame_id: &str, height: u32, width: u32, rgb:
     w.u8(0);
     w.u32(width * 3);
     w.primitive_seq(1, rgb);
+    w.finish()
+}
+
+/// The `format` of encoded image bytes, from their magic number.
+pub fn image_format(bytes: &[u8]) -> Option<&'static str> {
+    if bytes.starts_with(b"\x89PNG") {
+        Some("png")
+    } else if bytes.starts_with(&[0xff, 0xd8]) {
+        Some("jpeg")
+    } else if bytes.starts_with(b"RIFF") && bytes.get(8..12) == Some(b"WEBP") {
+        Some("webp")
+    } else {
+        None
+    }
+}
+
+pub fn encode_compressed_image(stamp_ns: u64, frame_id: &str, format: &str, bytes: &[u8]) -> Vec<u8> {
+    let mut w = CdrWriter::with_capacity(bytes.len() + 48 + frame_id.len());
+    header(&mut w, stamp_ns, frame_id);
+    w.string(format);
+    w.primitive_seq(1, bytes);
     w.finish()
 }
 
@@ -250,6 +287,18 @@ pub fn decode_step(kind: MessageKind, msg: &[u8]) -> Result<Step<'_>, StepError>
             }
             Step { stamp_ns, shape: vec![h, w, 3], data }
         }
+        MessageKind::CompressedImage => {
+            let format = r.string()?;
+            let data = r.primitive_seq(1)?;
+            if format.is_empty() || data.is_empty() {
+                return Err(StepError::Content(format!(
+                    "compressed image with format `{format}` and {} data bytes",
+                    data.len()
+                )));
+            }
+            // shape: the encoded length; the reader decodes it to the channel's frame shape
+            Step { stamp_ns, shape: vec![data.len()], data }
+        }
         MessageKind::JointState => {
             let names = r.string_seq()?;
             let data = r.primitive_seq(8)?;
@@ -290,8 +339,13 @@ mod tests {
 
     #[test]
     fn schema_names_round_trip() {
-        let mut kinds =
-            vec![MessageKind::Image, MessageKind::JointState, MessageKind::Episode, MessageKind::Float16Array];
+        let mut kinds = vec![
+            MessageKind::Image,
+            MessageKind::CompressedImage,
+            MessageKind::JointState,
+            MessageKind::Episode,
+            MessageKind::Float16Array,
+        ];
         kinds.extend(DType::ALL.map(MessageKind::Array));
         for k in kinds {
             assert_eq!(MessageKind::from_schema_name(&k.schema_name()), Some(k));
@@ -306,6 +360,12 @@ mod tests {
         let m = encode_image(1_500_000_000, "agentview", 2, 3, &rgb);
         let s = decode_step(MessageKind::Image, &m).expect("image");
         assert_eq!((s.stamp_ns, s.shape.clone(), s.data), (1_500_000_000, vec![2, 3, 3], &rgb[..]));
+
+        let png = b"\x89PNG fake bytes";
+        let m = encode_compressed_image(3, "top", "png", png);
+        let s = decode_step(MessageKind::CompressedImage, &m).expect("compressed image");
+        assert_eq!((s.stamp_ns, s.data), (3, &png[..]));
+        assert_eq!(image_format(png), Some("png"));
 
         let pos: Vec<u8> = [0.25f64, 1.0].iter().flat_map(|v| v.to_le_bytes()).collect();
         let m = encode_joint_state(50_000_000, &["a", "b"], &pos);

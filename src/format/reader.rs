@@ -231,9 +231,19 @@ impl PreparedFile {
                         self.rate_hz
                     )));
                 }
-                let step =
-                    msgs::decode_step(kind_of(spec), &m.data).map_err(|e| self.err(format!("{}: {e}", where_())))?;
-                if step.shape != spec.shape {
+                let kind = kind_of(spec);
+                let step = msgs::decode_step(kind, &m.data).map_err(|e| self.err(format!("{}: {e}", where_())))?;
+                let decoded;
+                let data = if kind == MessageKind::CompressedImage {
+                    let mut rgb = Vec::with_capacity(spec.row_bytes());
+                    super::image::decode_image(step.data, spec.shape[0], spec.shape[1], &mut rgb)
+                        .map_err(|e| self.err(format!("{}: {e}", where_())))?;
+                    decoded = rgb;
+                    &decoded[..]
+                } else {
+                    step.data
+                };
+                if kind != MessageKind::CompressedImage && step.shape != spec.shape {
                     return Err(self.err(format!(
                         "{}: shape {:?}, channel declares {:?}",
                         where_(),
@@ -246,7 +256,7 @@ impl PreparedFile {
                 }
                 seen[j][i] = true;
                 let rb = spec.row_bytes();
-                out[j].data[i * rb..(i + 1) * rb].copy_from_slice(step.data);
+                out[j].data[i * rb..(i + 1) * rb].copy_from_slice(data);
             }
         }
         for (j, s) in seen.iter().enumerate() {

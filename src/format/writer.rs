@@ -44,6 +44,30 @@ pub enum WriteError {
     Data { key: String, msg: String },
 }
 
+/// One key's steps for `write_rows`.
+pub enum Rows<'a> {
+    /// (steps, *row shape), fixed-size rows.
+    Array(&'a Array),
+    /// One encoded image per step (keys with `compressed`).
+    Encoded(&'a [Vec<u8>]),
+}
+
+impl Rows<'_> {
+    fn steps(&self) -> usize {
+        match self {
+            Rows::Array(a) => a.shape.first().copied().unwrap_or(0),
+            Rows::Encoded(v) => v.len(),
+        }
+    }
+
+    fn row(&self, i: usize, row_bytes: usize) -> &[u8] {
+        match self {
+            Rows::Array(a) => &a.data[i * row_bytes..(i + 1) * row_bytes],
+            Rows::Encoded(v) => &v[i],
+        }
+    }
+}
+
 /// Writes one prepared file. Call `write_episode` per episode, then `finish`.
 pub struct PreparedWriter<W: Write + Seek> {
     mcap: mcap::Writer<W>,
@@ -98,7 +122,7 @@ impl<W: Write + Seek> PreparedWriter<W> {
             md.insert("source_key".to_string(), k.key.clone());
             md.insert("dtype".to_string(), k.dtype.name().to_string());
             md.insert("shape".to_string(), serde_json::to_string(&k.shape).unwrap_or_default());
-            if kind == MessageKind::Image {
+            if kind.is_camera() {
                 md.insert("image_convention".to_string(), image_convention.to_string());
             }
             channels.push(mcap.add_channel(sid, &k.topic, MESSAGE_ENCODING, &md)?);
@@ -131,6 +155,10 @@ impl<W: Write + Seek> PreparedWriter<W> {
             MessageKind::Image => {
                 msgs::encode_image(time, spec.frame_id(), spec.shape[0] as u32, spec.shape[1] as u32, row)
             }
+            MessageKind::CompressedImage => {
+                let format = msgs::image_format(row).unwrap_or("unknown");
+                msgs::encode_compressed_image(time, spec.frame_id(), format, row)
+            }
             MessageKind::JointState => {
                 let names: Vec<&str> = self.joint_names[k].iter().map(String::as_str).collect();
                 msgs::encode_joint_state(time, &names, row)
@@ -141,22 +169,56 @@ impl<W: Write + Seek> PreparedWriter<W> {
 
     /// Writes one episode; `arrays[i]` holds key `i` with shape (steps, *row shape).
     pub fn write_episode(&mut self, name: &str, attributes: &AttrMap, arrays: &[Array]) -> Result<(), WriteError> {
-        let steps = arrays.first().and_then(|a| a.shape.first().copied()).unwrap_or(0);
-        for (spec, a) in self.keys.iter().zip(arrays) {
-            let mut want = vec![steps];
-            want.extend_from_slice(&spec.shape);
-            if a.dtype != spec.dtype || a.shape != want || a.data.len() != steps * spec.row_bytes() {
-                return Err(WriteError::Data {
-                    key: format!("{name}/{}", spec.key),
-                    msg: format!("expected {} {:?}, got {} {:?}", spec.dtype, want, a.dtype, a.shape),
-                });
-            }
-        }
-        if arrays.len() != self.keys.len() {
+        let rows: Vec<Rows> = arrays.iter().map(Rows::Array).collect();
+        self.write_rows(name, attributes, &rows)
+    }
+
+    /// Writes one episode; `rows[i]` holds key `i`: an array of shape (steps, *row shape),
+    /// or for a `compressed` key one encoded image (PNG, JPEG, WebP) per step.
+    pub fn write_rows(&mut self, name: &str, attributes: &AttrMap, rows: &[Rows]) -> Result<(), WriteError> {
+        let steps = rows.first().map(Rows::steps).unwrap_or(0);
+        if rows.len() != self.keys.len() {
             return Err(WriteError::Data {
                 key: name.into(),
-                msg: format!("{} arrays for {} keys", arrays.len(), self.keys.len()),
+                msg: format!("{} arrays for {} keys", rows.len(), self.keys.len()),
             });
+        }
+        for (spec, r) in self.keys.iter().zip(rows) {
+            let key = || format!("{name}/{}", spec.key);
+            match r {
+                Rows::Array(a) => {
+                    let mut want = vec![steps];
+                    want.extend_from_slice(&spec.shape);
+                    if spec.compressed
+                        || a.dtype != spec.dtype
+                        || a.shape != want
+                        || a.data.len() != steps * spec.row_bytes()
+                    {
+                        return Err(WriteError::Data {
+                            key: key(),
+                            msg: format!("expected {} {:?}, got {} {:?}", spec.dtype, want, a.dtype, a.shape),
+                        });
+                    }
+                }
+                Rows::Encoded(v) => {
+                    if !spec.compressed || v.len() != steps {
+                        return Err(WriteError::Data {
+                            key: key(),
+                            msg: format!(
+                                "{} encoded images for {steps} steps of a compressed={} key",
+                                v.len(),
+                                spec.compressed
+                            ),
+                        });
+                    }
+                    if let Some(i) = v.iter().position(|b| msgs::image_format(b).is_none()) {
+                        return Err(WriteError::Data {
+                            key: key(),
+                            msg: format!("step {i}: bytes are neither PNG, JPEG nor WebP"),
+                        });
+                    }
+                }
+            }
         }
         let start = self.next_start_ns;
         let index = self.episodes.len();
@@ -173,8 +235,7 @@ impl<W: Write + Seek> PreparedWriter<W> {
         for i in 0..steps {
             let t = step_time_ns(start, i, self.rate_hz);
             for &k in &low {
-                let rb = self.keys[k].row_bytes();
-                let m = self.encode(k, t, &arrays[k].data[i * rb..(i + 1) * rb]);
+                let m = self.encode(k, t, rows[k].row(i, self.keys[k].row_bytes()));
                 self.message(self.channels[k], t, &m)?;
             }
         }
@@ -185,7 +246,7 @@ impl<W: Write + Seek> PreparedWriter<W> {
             let rb = self.keys[k].row_bytes();
             for i in 0..steps {
                 let t = step_time_ns(start, i, self.rate_hz);
-                let m = self.encode(k, t, &arrays[k].data[i * rb..(i + 1) * rb]);
+                let m = self.encode(k, t, rows[k].row(i, rb));
                 self.message(self.channels[k], t, &m)?;
             }
             self.mcap.flush()?;

@@ -15,13 +15,13 @@ use std::sync::{Arc, Mutex};
 use sha2::{Digest, Sha256};
 
 use super::video::VideoCursor;
-use super::{ChannelSource, DataFile, EpisodePlan, LeRobotError, LeRobotVersion, Plan};
+use super::{ChannelSource, DataFile, EpisodePlan, LeRobotError, LeRobotVersion, OwnedRows, Plan};
 use crate::convert::{sha256_file, ConvertError, ConvertOptions, Outcome, SourceFormat};
 use crate::format::attrs::{Attr, AttrMap};
 use crate::format::dtype::{Array, DType};
 use crate::format::meta;
 use crate::format::reader::PreparedFile;
-use crate::format::writer::{PreparedWriter, WriteError};
+use crate::format::writer::{PreparedWriter, Rows, WriteError};
 
 /// The image orientation of LeRobot frames: as the video shows them, row 0 at the top.
 pub const IMAGE_CONVENTION: &str = "opencv";
@@ -185,11 +185,11 @@ fn episode_attrs(plan: &Plan, e: &EpisodePlan) -> AttrMap {
     m
 }
 
-type Rows = Result<super::EpisodeRows, String>;
+type RowsResult = Result<super::EpisodeRows, String>;
 type Frames = Option<Result<Vec<u8>, String>>;
 
 /// The parquet side: each episode's rows, in turn; the timestamps go to the cameras.
-fn rows_stage(job: &TaskJob, to_cams: Vec<SyncSender<Option<Vec<f64>>>>, to_writer: SyncSender<Rows>) {
+fn rows_stage(job: &TaskJob, to_cams: Vec<SyncSender<Option<Vec<f64>>>>, to_writer: SyncSender<RowsResult>) {
     let plan = &*job.plan;
     let mut cache: Option<Result<DataFile, (PathBuf, String)>> = None;
     for &i in &job.episodes {
@@ -300,7 +300,7 @@ pub fn convert_task(
         .collect();
     let mut codecs: BTreeMap<String, String> = BTreeMap::new();
     let (steps, written, skipped) = std::thread::scope(|scope| -> Result<(usize, usize, Vec<String>), ConvertError> {
-        let (rows_tx, rows_rx) = sync_channel::<Rows>(2);
+        let (rows_tx, rows_rx) = sync_channel::<RowsResult>(2);
         let mut ts_txs = Vec::new();
         let mut frame_rxs = Vec::new();
         for (_, feature, shape) in &cams {
@@ -331,7 +331,7 @@ pub fn convert_task(
             for ((k, _, (h, w)), f) in cams.iter().zip(frames) {
                 match f {
                     Some(Ok(data)) if problems.is_empty() => {
-                        arrays[*k] = Some(Array::new(DType::Uint8, vec![e.length, *h, *w, 3], data));
+                        arrays[*k] = Some(OwnedRows::Array(Array::new(DType::Uint8, vec![e.length, *h, *w, 3], data)));
                     }
                     Some(Err(m)) => problems.push(m),
                     _ => {}
@@ -342,8 +342,15 @@ pub fn convert_task(
                 progress(e.length as u64);
                 continue;
             }
-            let arrays: Vec<Array> = arrays.into_iter().flatten().collect();
-            writer.write_episode(&format!("episode_{:06}", e.index), &episode_attrs(plan, e), &arrays).map_err(
+            let owned: Vec<OwnedRows> = arrays.into_iter().flatten().collect();
+            let rows: Vec<Rows> = owned
+                .iter()
+                .map(|o| match o {
+                    OwnedRows::Array(a) => Rows::Array(a),
+                    OwnedRows::Encoded(v) => Rows::Encoded(v),
+                })
+                .collect();
+            writer.write_rows(&format!("episode_{:06}", e.index), &episode_attrs(plan, e), &rows).map_err(
                 |e| match e {
                     WriteError::Data { key, msg } => werr(format!("{key}: {msg}")),
                     other => werr(other.to_string()),

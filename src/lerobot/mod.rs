@@ -199,7 +199,12 @@ pub enum ChannelSource {
     Video {
         feature: String,
     },
+    /// An `image` feature decoded to rgb8.
     Image {
+        feature: String,
+    },
+    /// An `image` feature kept as the encoded bytes stored (`--keep-compressed`).
+    EncodedImage {
         feature: String,
     },
 }
@@ -375,7 +380,8 @@ fn image_hw(f: &Feature) -> (usize, usize) {
 
 /// Reads and checks the meta files of the dataset at `root` (see `dataset_root`),
 /// and maps its features to output keys with `rules` (applied in order).
-pub fn plan(root: &Path, rules: &[MapRule]) -> Result<Plan, LeRobotError> {
+/// `keep_compressed`: `image` features stay encoded (`sensor_msgs/msg/CompressedImage`).
+pub fn plan(root: &Path, rules: &[MapRule], keep_compressed: bool) -> Result<Plan, LeRobotError> {
     let meta = root.join("meta");
     let info_path = meta.join("info.json");
     let version = detect_version(root)?;
@@ -627,7 +633,7 @@ pub fn plan(root: &Path, rules: &[MapRule]) -> Result<Plan, LeRobotError> {
     if episodes.is_empty() {
         return Err(ferr(&meta, "lists no episodes"));
     }
-    let (keys, sources, skipped_features) = map_features(&features, rules, &info_path)?;
+    let (keys, sources, skipped_features) = map_features(&features, rules, keep_compressed, &info_path)?;
     Ok(Plan {
         root: root.to_path_buf(),
         version,
@@ -666,7 +672,26 @@ type Mapped = (Vec<KeySpec>, Vec<ChannelSource>, Vec<String>);
 /// Output keys: first the mapped ones (in rule order), then every unmapped feature
 /// under its own LeRobot name (sorted by name). A feature used by a rule is not
 /// also written under its own name.
-fn map_features(features: &[Feature], rules: &[MapRule], info_path: &Path) -> Result<Mapped, LeRobotError> {
+fn map_features(
+    features: &[Feature],
+    rules: &[MapRule],
+    keep_compressed: bool,
+    info_path: &Path,
+) -> Result<Mapped, LeRobotError> {
+    let image_key = |target: &str, f: &Feature| -> (KeySpec, ChannelSource) {
+        let (h, w) = image_hw(f);
+        let mut spec = KeySpec::new(target, DType::Uint8, vec![h, w, 3]);
+        let feature = f.name.clone();
+        let src = match f.storage {
+            Storage::Video => ChannelSource::Video { feature },
+            _ if keep_compressed => {
+                spec.compressed = true;
+                ChannelSource::EncodedImage { feature }
+            }
+            _ => ChannelSource::Image { feature },
+        };
+        (spec, src)
+    };
     let mut keys = Vec::new();
     let mut sources = Vec::new();
     let mut used: Vec<&str> = Vec::new();
@@ -692,13 +717,7 @@ fn map_features(features: &[Feature], rules: &[MapRule], info_path: &Path) -> Re
                         r.target, f.name
                     )));
                 }
-                let (h, w) = image_hw(f);
-                let src = if f.storage == Storage::Video {
-                    ChannelSource::Video { feature: f.name.clone() }
-                } else {
-                    ChannelSource::Image { feature: f.name.clone() }
-                };
-                (KeySpec::new(&r.target, DType::Uint8, vec![h, w, 3]), src)
+                image_key(&r.target, f)
             }
             Storage::Numeric(dt) => {
                 let width = f.width();
@@ -737,15 +756,7 @@ fn map_features(features: &[Feature], rules: &[MapRule], info_path: &Path) -> Re
             continue;
         }
         let (spec, src) = match f.storage {
-            Storage::Video | Storage::Image => {
-                let (h, w) = image_hw(f);
-                let src = if f.storage == Storage::Video {
-                    ChannelSource::Video { feature: f.name.clone() }
-                } else {
-                    ChannelSource::Image { feature: f.name.clone() }
-                };
-                (KeySpec::new(&f.name, DType::Uint8, vec![h, w, 3]), src)
-            }
+            Storage::Video | Storage::Image => image_key(&f.name, f),
             Storage::Numeric(dt) => {
                 let width = f.width();
                 let shape = if f.shape.is_empty() { vec![1] } else { f.shape.clone() };
@@ -788,7 +799,9 @@ pub fn data_columns(plan: &Plan) -> Vec<String> {
     }
     for s in &plan.sources {
         match s {
-            ChannelSource::Column { feature, .. } | ChannelSource::Image { feature } => {
+            ChannelSource::Column { feature, .. }
+            | ChannelSource::Image { feature }
+            | ChannelSource::EncodedImage { feature } => {
                 if !cols.contains(feature) {
                     cols.push(feature.clone())
                 }
@@ -806,10 +819,17 @@ pub fn read_data_file(plan: &Plan, path: &Path) -> Result<DataFile, String> {
     Ok(DataFile { path: path.to_path_buf(), table })
 }
 
-/// One episode's parquet part: the arrays of its column and image keys (`None` at the
+/// One key's rows of one episode.
+pub enum OwnedRows {
+    Array(Array),
+    /// One encoded image per step.
+    Encoded(Vec<Vec<u8>>),
+}
+
+/// One episode's parquet part: the rows of its column and image keys (`None` at the
 /// positions of video keys), and the video query time of each frame (its `timestamp`).
 pub struct EpisodeRows {
-    pub arrays: Vec<Option<Array>>,
+    pub arrays: Vec<Option<OwnedRows>>,
     pub timestamps: Vec<f64>,
 }
 
@@ -895,7 +915,7 @@ pub fn episode_rows(plan: &Plan, ep: &EpisodePlan, file: &DataFile) -> Result<Ep
                 if let Some(j) = a.first_non_finite() {
                     return Err(format!("column `{feature}`: NaN or infinite value at row {}", j / (end - start)));
                 }
-                arrays.push(Some(a));
+                arrays.push(Some(OwnedRows::Array(a)));
             }
             ChannelSource::Image { feature } => {
                 let Column::Bytes(b) = t.get(feature)? else {
@@ -907,7 +927,21 @@ pub fn episode_rows(plan: &Plan, ep: &EpisodePlan, file: &DataFile) -> Result<Ep
                     video::decode_image(img, h, w, &mut data)
                         .map_err(|m| format!("column `{feature}` row {k}: {m}"))?;
                 }
-                arrays.push(Some(Array::new(DType::Uint8, vec![n, h, w, 3], data)));
+                arrays.push(Some(OwnedRows::Array(Array::new(DType::Uint8, vec![n, h, w, 3], data))));
+            }
+            ChannelSource::EncodedImage { feature } => {
+                let Column::Bytes(b) = t.get(feature)? else {
+                    return Err(format!("column `{feature}` is not an image column"));
+                };
+                // Kept as stored, but checked to decode to the declared size.
+                let (h, w) = (spec.shape[0], spec.shape[1]);
+                let mut scratch = Vec::with_capacity(h * w * 3);
+                for (k, img) in b[lo..hi].iter().enumerate() {
+                    scratch.clear();
+                    video::decode_image(img, h, w, &mut scratch)
+                        .map_err(|m| format!("column `{feature}` row {k}: {m}"))?;
+                }
+                arrays.push(Some(OwnedRows::Encoded(b[lo..hi].to_vec())));
             }
             ChannelSource::Video { .. } => arrays.push(None),
         }

@@ -32,6 +32,11 @@ pub struct Args {
     /// LeRobot: a named mapping, applied before --map rules
     #[arg(long, value_enum)]
     preset: Option<Preset>,
+    /// LeRobot: keep `image` features (PNG/JPEG bytes in the parquet) as they are stored,
+    /// as sensor_msgs/CompressedImage, instead of decoding them to rgb8 Image (the
+    /// default); video frames are always decoded
+    #[arg(long)]
+    keep_compressed: bool,
     /// LeRobot: a video frame serves a timestamp when within this many seconds of it
     #[arg(long, default_value_t = 1e-4)]
     video_tolerance: f64,
@@ -89,7 +94,7 @@ pub fn run(a: Args) -> anyhow::Result<Outcome> {
     for p in &a.inputs {
         if p.is_dir() {
             if let Some(root) = lerobot::dataset_root(p) {
-                match lerobot::plan(&root, &rules) {
+                match lerobot::plan(&root, &rules, a.keep_compressed) {
                     Ok(plan) => jobs.extend(task_jobs(plan).into_iter().map(Job::LeRobot)),
                     Err(e @ lerobot::LeRobotError::Usage(_)) => return Err(UsageError(e.to_string()).into()),
                     Err(e) => {
