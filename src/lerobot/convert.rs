@@ -269,9 +269,12 @@ pub fn convert_task(
 ) -> Result<Outcome, ConvertError> {
     let plan = &*job.plan;
     let output = out_dir.join(&job.output_name);
-    let (sha, files_json, source_bytes) = job.digest();
+    // The digest is needed first only to compare with an existing output; otherwise the
+    // sources are hashed while they are converted.
+    let mut digest = None;
     if output.exists() && !opts.overwrite {
-        if PreparedFile::open(&output).ok().is_some_and(|f| f.info().get("source_sha256") == Some(&sha)) {
+        let (sha, ..) = digest.insert(job.digest());
+        if PreparedFile::open(&output).ok().is_some_and(|f| f.info().get("source_sha256") == Some(&*sha)) {
             progress(job.frames);
             return Ok(Outcome::UpToDate { output });
         }
@@ -299,7 +302,9 @@ pub fn convert_task(
         })
         .collect();
     let mut codecs: BTreeMap<String, String> = BTreeMap::new();
-    let (steps, written, skipped) = std::thread::scope(|scope| -> Result<(usize, usize, Vec<String>), ConvertError> {
+    type Done = (usize, usize, Vec<String>, (String, String, u64));
+    let (steps, written, skipped, digest) = std::thread::scope(|scope| -> Result<Done, ConvertError> {
+        let hasher = scope.spawn(|| digest.unwrap_or_else(|| job.digest()));
         let (rows_tx, rows_rx) = sync_channel::<RowsResult>(2);
         let mut ts_txs = Vec::new();
         let mut frame_rxs = Vec::new();
@@ -360,8 +365,10 @@ pub fn convert_task(
             written += 1;
             progress(e.length as u64);
         }
-        Ok((steps, written, skipped))
+        let digest = hasher.join().map_err(|_| werr("hashing thread panicked".into()))?;
+        Ok((steps, written, skipped, digest))
     })?;
+    let (sha, files_json, source_bytes) = digest;
     if written == 0 {
         return Err(ConvertError::AllEpisodesFailed(output, skipped.first().cloned().unwrap_or_default()));
     }
