@@ -75,8 +75,7 @@ impl Job {
         }
     }
 
-    /// Progress units: bytes for LIBERO files, frames for LeRobot tasks (scaled to the
-    /// bytes of their share of the dataset so one bar serves both).
+    /// Progress units: bytes for LIBERO files, frames for LeRobot tasks.
     fn size(&self) -> u64 {
         match self {
             Job::Libero(p) => std::fs::metadata(p).map(|m| m.len()).unwrap_or(0),
@@ -142,9 +141,13 @@ pub fn run(a: Args) -> anyhow::Result<Outcome> {
     let sizes: Vec<u64> = jobs.iter().map(Job::size).collect();
     let pb = ProgressBar::new(sizes.iter().sum());
     pb.set_style(
-        ProgressStyle::with_template("{spinner} converting [{bar:30}] {pos}/{len} eta {eta}")
-            .unwrap_or_else(|_| ProgressStyle::default_bar())
-            .progress_chars("=> "),
+        ProgressStyle::with_template(if jobs.iter().all(|j| matches!(j, Job::Libero(_))) {
+            "{spinner} converting [{bar:30}] {bytes}/{total_bytes} {bytes_per_sec} eta {eta}"
+        } else {
+            "{spinner} converting [{bar:30}] {pos}/{len} eta {eta}"
+        })
+        .unwrap_or_else(|_| ProgressStyle::default_bar())
+        .progress_chars("=> "),
     );
     let pool = rayon::ThreadPoolBuilder::new().num_threads(njobs).build().context("cannot start worker threads")?;
     let started = Instant::now();
