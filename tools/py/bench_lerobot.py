@@ -14,6 +14,7 @@ Generates a LeRobot v3.0 dataset shaped like the LIBERO exports on the hub (two
 
 import argparse
 import os
+import resource
 import shutil
 import subprocess
 import sys
@@ -27,10 +28,20 @@ sys.path.insert(0, str(Path(__file__).parent))
 from lerobot_fixture import write_fixture  # noqa: E402
 
 
+def cpu():
+    r = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return r.ru_utime + r.ru_stime
+
+
 def timed(cmd, **kw):
-    t = time.perf_counter()
+    """Wall seconds of a command; its CPU seconds (user + system) are added to CPU[0]."""
+    t, c = time.perf_counter(), cpu()
     subprocess.run(cmd, check=True, **kw)
+    CPU[0] += cpu() - c
     return time.perf_counter() - t
+
+
+CPU = [0.0]
 
 
 def frames_in(ds):
@@ -52,6 +63,7 @@ def main():
     p.add_argument("--input", help="benchmark this LeRobot dataset folder instead")
     p.add_argument("--binary", default=os.environ.get("DMPEL_DATA", str(ROOT / "target" / "release" / "dmpel-data")))
     p.add_argument("--preset", default="libero", help="mapping preset passed to convert ('' for none)")
+    p.add_argument("--compression", default="zstd", choices=["zstd", "lz4", "none"], help="passed to convert")
     a = p.parse_args()
     binary = Path(a.binary)
     if not binary.exists():
@@ -74,10 +86,17 @@ def main():
         def ours():
             out = work / "ours"
             shutil.rmtree(out, ignore_errors=True)
-            cmd = [str(binary), "convert", str(ds), "-o", str(out)] + (["--preset", a.preset] if a.preset else [])
+            cmd = [str(binary), "convert", str(ds), "-o", str(out), "--compression", a.compression]
+            cmd += ["--preset", a.preset] if a.preset else []
             return timed(cmd, stdout=subprocess.DEVNULL)
 
-        t_ours = min(ours() for _ in range(a.repeat))
+        def best(f):
+            """Best wall time of --repeat runs, and the mean CPU seconds of one."""
+            CPU[0] = 0.0
+            t = min(f() for _ in range(a.repeat))
+            return t, CPU[0] / a.repeat
+
+        t_ours, c_ours = best(ours)
         out_mb = sum(f.stat().st_size for f in (work / "ours").glob("*.mcap")) / 1e6
 
         def ffmpeg(extra):
@@ -86,14 +105,16 @@ def main():
                 t += timed(["ffmpeg", "-hide_banner", "-loglevel", "error", "-i", str(v), *extra, "-f", "null", "-"])
             return t
 
-        t_null = min(ffmpeg([]) for _ in range(a.repeat))
-        t_rgb = min(ffmpeg(["-pix_fmt", "rgb24"]) for _ in range(a.repeat))
+        t_null, c_null = best(lambda: ffmpeg([]))
+        t_rgb, c_rgb = best(lambda: ffmpeg(["-pix_fmt", "rgb24"]))
         fps = lambda t: frames / t  # noqa: E731
-        print(f"{'dmpel-data convert':<34} {t_ours:8.2f} s {fps(t_ours):9.0f} frames/s  output {out_mb:8.1f} MB")
-        print(f"{'ffmpeg -f null (decode only)':<34} {t_null:8.2f} s {fps(t_null):9.0f} frames/s")
-        print(f"{'ffmpeg -pix_fmt rgb24 -f null':<34} {t_rgb:8.2f} s {fps(t_rgb):9.0f} frames/s")
-        print(f"dmpel-data / ffmpeg decode only: {t_null / t_ours * 100:.0f}%")
-        print(f"dmpel-data / ffmpeg to rgb24:    {t_rgb / t_ours * 100:.0f}%")
+        name = f"dmpel-data convert ({a.compression})"
+        print(f"{'':<34} {'wall':>8}   {'frames/s':>9}   {'CPU s':>6}")
+        print(f"{name:<34} {t_ours:8.2f} s {fps(t_ours):9.0f}   {c_ours:6.2f}   output {out_mb:.1f} MB")
+        print(f"{'ffmpeg -f null (decode only)':<34} {t_null:8.2f} s {fps(t_null):9.0f}   {c_null:6.2f}")
+        print(f"{'ffmpeg -pix_fmt rgb24 -f null':<34} {t_rgb:8.2f} s {fps(t_rgb):9.0f}   {c_rgb:6.2f}")
+        print(f"dmpel-data / ffmpeg decode only: {t_null / t_ours * 100:.0f}% of its frames/s")
+        print(f"dmpel-data / ffmpeg to rgb24:    {t_rgb / t_ours * 100:.0f}% of its frames/s")
     finally:
         if not a.keep:
             shutil.rmtree(work, ignore_errors=True)
