@@ -256,6 +256,24 @@ fn v21_h264_unmapped_keeps_lerobot_names_and_parquet_images() {
     assert!(v.status.success(), "{}{}", stdout(&v), stderr(&v));
 }
 
+#[test]
+fn v20_hevc_converts_and_keeps_its_stats() {
+    let dir = tempfile::tempdir().unwrap();
+    let (ds, truth) = fixture(dir.path(), "v20", "v2.0", "hevc", 2);
+    let out = dir.path().join("prepared");
+    let o = run(&["convert", ds.to_str().unwrap(), "-o", out.to_str().unwrap()]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    check_against_truth(&out, &ds, &truth, false);
+    let f = PreparedFile::open(out.join(format!("{}.mcap", stem(truth["tasks"][0].as_str().unwrap())))).unwrap();
+    assert_eq!(f.info()["source_format"], "lerobot_v2.0");
+    assert_eq!(
+        f.info()["lerobot_video_codecs"],
+        r#"{"observation.images.image":"hevc","observation.images.wrist_image":"hevc"}"#
+    );
+    let stats = &f.metadata("lerobot.stats").unwrap()["json"];
+    assert_eq!(stats, &std::fs::read_to_string(ds.join("meta/stats.json")).unwrap());
+}
+
 fn write(p: &Path, s: &str) {
     std::fs::write(p, s).unwrap();
 }

@@ -247,12 +247,21 @@ def write_v2(out, info, eps):
     with open(out / "meta" / "tasks.jsonl", "w") as f:
         for i, t in enumerate(TASKS):
             f.write(json.dumps({"task_index": i, "task": t}) + "\n")
-    with open(out / "meta" / "episodes.jsonl", "w") as f, open(out / "meta" / "episodes_stats.jsonl", "w") as g:
+    with open(out / "meta" / "episodes.jsonl", "w") as f:
         for ep in eps:
             f.write(json.dumps({"episode_index": ep["index"], "tasks": [TASKS[ep["task_index"]]], "length": ep["n"]}))
             f.write("\n")
-            stats = {"observation.state": stats_of(ep["state"]), "action": stats_of(ep["action"])}
-            g.write(json.dumps({"episode_index": ep["index"], "stats": stats}) + "\n")
+    if info["codebase_version"] == "v2.0":  # v2.0: dataset-wide stats; v2.1: per episode
+        stats = {
+            "observation.state": stats_of(np.concatenate([ep["state"] for ep in eps])),
+            "action": stats_of(np.concatenate([ep["action"] for ep in eps])),
+        }
+        (out / "meta" / "stats.json").write_text(json.dumps(stats, indent=4))
+    else:
+        with open(out / "meta" / "episodes_stats.jsonl", "w") as g:
+            for ep in eps:
+                stats = {"observation.state": stats_of(ep["state"]), "action": stats_of(ep["action"])}
+                g.write(json.dumps({"episode_index": ep["index"], "stats": stats}) + "\n")
     for ep in eps:
         p = out / "data" / "chunk-000" / f"episode_{ep['index']:06d}.parquet"
         p.parent.mkdir(parents=True, exist_ok=True)
