@@ -58,6 +58,15 @@ impl LeRobotVersion {
         }
     }
 
+    /// Whether per-episode statistics are in `meta/episodes_stats.jsonl` (v2.1; v2.0 has
+    /// only `meta/stats.json`, v3.0 keeps them as `stats/*` columns of the episodes files).
+    pub fn episodes_stats_jsonl(self) -> bool {
+        match self {
+            LeRobotVersion::V2_1 => true,
+            LeRobotVersion::V2_0 | LeRobotVersion::V3_0 => false,
+        }
+    }
+
     pub fn name(self) -> &'static str {
         match self {
             LeRobotVersion::V2_0 => "v2.0",
@@ -427,7 +436,7 @@ pub fn plan(root: &Path, rules: &[MapRule], keep_compressed: bool) -> Result<Pla
             tasks = t;
             let by_text: BTreeMap<&str, i64> = tasks.iter().map(|(i, s)| (s.as_str(), *i)).collect();
             let mut stats: BTreeMap<i64, Value> = BTreeMap::new();
-            if version == LeRobotVersion::V2_1 {
+            if version.episodes_stats_jsonl() {
                 let sp = meta.join("episodes_stats.jsonl");
                 if sp.is_file() {
                     for v in read_jsonl(&sp)? {
@@ -794,8 +803,10 @@ pub struct DataFile {
 /// Columns a plan reads from the data files.
 pub fn data_columns(plan: &Plan) -> Vec<String> {
     let mut cols: Vec<String> = vec!["episode_index".into(), "frame_index".into(), "timestamp".into()];
-    if plan.version == LeRobotVersion::V3_0 {
-        cols.push("index".into());
+    match plan.version {
+        // v3.0 files hold several episodes, found by their global `index`
+        LeRobotVersion::V3_0 => cols.push("index".into()),
+        LeRobotVersion::V2_0 | LeRobotVersion::V2_1 => {}
     }
     for s in &plan.sources {
         match s {
