@@ -1,7 +1,7 @@
 """Command line: `tools/dmpel-sim <command> ...` (argparse subcommands).
 
-Commands: setup, list, generate, expert-eval.  (A later `eval` command for
-learned policies plugs in as one more subparser in `build_parser`.)
+Commands: setup, list, generate, expert-eval, eval (closed-loop evaluation of
+a learned policy; the contract is in pipelines/RUNS.md).
 """
 
 import argparse
@@ -57,6 +57,29 @@ def build_parser():
     p.add_argument("--episodes", type=int, default=50, help="fixed initial states per task, 1-50 (default 50)")
     p.add_argument("-o", "--out", default=None, help="write the JSON report here")
     p.set_defaults(func=cmd_expert_eval)
+
+    p = sub.add_parser("eval", help="closed-loop success of a policy checkpoint on LIBERO's fixed initial states")
+    who = p.add_mutually_exclusive_group(required=True)
+    who.add_argument("--policy", metavar="CHECKPOINT_DIR",
+                     help="checkpoint folder (policy.safetensors + policy.json), run by the dmpel_py module")
+    who.add_argument("--policy-factory", metavar="MODULE:CALLABLE",
+                     help="an in-process Python policy instead (tests, references), "
+                          "e.g. dmpel_sim.evaluate:ExpertPolicy")
+    p.add_argument("--suite", required=True, help="libero_object | libero_spatial | libero_goal | libero_90 | libero_10")
+    p.add_argument("--tasks", required=True, help="suite task ids in learning order, e.g. 0,1,2 or 0-9")
+    p.add_argument("--slots", default=None, help="lifelong slot of each task (default: position in --tasks)")
+    p.add_argument("--split", required=True, help="selection (init states 0-24) | report (25-49)")
+    p.add_argument("--episodes", type=int, required=True, help="episodes per task, 1-25 (episode i: i-th state of the split)")
+    p.add_argument("--workers", type=int, default=_default_workers(), help="worker processes (default: 2 or #cores)")
+    p.add_argument("--max-steps", type=int, default=None, help="policy steps per episode (default: per suite)")
+    p.add_argument("--seed", type=int, default=0, help="seed (default 0)")
+    p.add_argument("--t-syn", type=int, default=1, help="router synchronisation interval in steps (default 1)")
+    p.add_argument("--top-k", type=int, default=None, help="keep the K largest router coefficients per sub-module")
+    p.add_argument("--video", default=None, metavar="DIR", help="agentview video of the first episode of each task")
+    p.add_argument("--record-coefficients", action="store_true",
+                   help="store the router coefficients of the first episode of the first task")
+    p.add_argument("--out", required=True, help="the dmpel.eval JSON file to write")
+    p.set_defaults(func=cmd_eval)
     return ap
 
 
@@ -143,6 +166,32 @@ def cmd_expert_eval(args):
     rep = expert_eval(args.suite, args.tasks, episodes=args.episodes, workers=args.workers, out=args.out)
     print(json.dumps({"suite": rep["suite"], "episodes": rep["episodes"], "successes": rep["successes"],
                       "success_rate": rep["success_rate"]}))
+    return 0
+
+
+def cmd_eval(args):
+    from . import env as E
+    from .evaluate import evaluate, parse_id_list
+
+    E.check_suite(args.suite)
+    _check_workers(args)
+    if args.t_syn < 1:
+        raise SimError(f"--t-syn must be at least 1 (got {args.t_syn})")
+    if args.top_k is not None and args.top_k < 1:
+        raise SimError(f"--top-k must be at least 1 (got {args.top_k})")
+    tasks = parse_id_list(args.tasks, "task list")
+    slots = parse_id_list(args.slots, "slot list") if args.slots is not None else None
+    if args.policy is not None:
+        spec = {"kind": "checkpoint", "path": os.path.abspath(args.policy), "t_syn": args.t_syn, "top_k": args.top_k}
+        label = args.policy
+    else:
+        spec = {"kind": "factory", "target": args.policy_factory, "kwargs": {}}
+        label = "factory:" + args.policy_factory
+    rep = evaluate(args.suite, tasks, args.split, args.episodes, spec, label, args.out, slots=slots,
+                   workers=args.workers, max_steps=args.max_steps, seed=args.seed, video_dir=args.video,
+                   record_coefficients=args.record_coefficients)
+    print(json.dumps({"out": args.out, "success_rate": [t["success_rate"] for t in rep["tasks"]],
+                      "wall_s": rep["wall_s"]}))
     return 0
 
 
