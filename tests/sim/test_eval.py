@@ -173,7 +173,7 @@ def test_png_writer(tmp_path):
         (["--episodes", "26"], "26"),
         (["--slots", "0,1"], "--slots"),
         (["--policy", "/nonexistent/ckpt"], "/nonexistent/ckpt"),
-        (["--policy", "EMPTY"], "policy.safetensors"),
+        (["--policy", "EMPTY"], "policy.json"),
     ],
 )
 def test_eval_errors(tmp_path, args, needle):

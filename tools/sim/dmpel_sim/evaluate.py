@@ -107,13 +107,14 @@ class ExpertPolicy:
 
 
 def _checkpoint_files(path):
+    """The files PolicyRuntime::load reads: a lifelong checkpoint (policy.json +
+    policy.safetensors) or a pretrained one (config.json)."""
     if not os.path.isdir(path):
         raise SimError(f"policy checkpoint '{path}' is not a directory",
                        hint="pass a checkpoint folder (task-KK/ or final/) holding policy.safetensors and policy.json")
-    for name in ("policy.safetensors", "policy.json"):
-        if not os.path.isfile(os.path.join(path, name)):
-            raise SimError(f"policy checkpoint '{path}' has no {name}",
-                           hint="a checkpoint folder (task-KK/ or final/) holds policy.safetensors and policy.json")
+    if not any(os.path.isfile(os.path.join(path, n)) for n in ("policy.json", "config.json")):
+        raise SimError(f"policy checkpoint '{path}' has neither policy.json (lifelong) nor config.json (pretrained)",
+                       hint="a checkpoint folder (task-KK/ or final/) holds policy.safetensors and policy.json")
 
 
 def make_policy(spec):
