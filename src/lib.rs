@@ -7,3 +7,5 @@ pub mod embed;
 pub mod format;
 pub mod learn;
 pub mod libero;
+pub mod metrics;
+pub mod report;
