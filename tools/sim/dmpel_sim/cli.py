@@ -97,6 +97,12 @@ def cmd_setup(args):
     import numpy
     import robosuite
 
+    try:
+        import dmpel_py
+
+        policy_module = dmpel_py.__file__
+    except ImportError:
+        policy_module = None
     print(
         json.dumps(
             {
@@ -106,6 +112,7 @@ def cmd_setup(args):
                 "h5py": h5py.__version__,
                 "LIBERO_CONFIG_PATH": os.environ.get("LIBERO_CONFIG_PATH"),
                 "MUJOCO_GL": os.environ.get("MUJOCO_GL"),
+                "dmpel_py": policy_module,
             }
         )
     )

@@ -269,9 +269,14 @@ class _Pool:
     def map(self, jobs):
         if self.pool is None:
             return [run_episode(j) for j in jobs]
+        from concurrent.futures.process import BrokenProcessPool
+
         futures = [self.pool.submit(run_episode, j) for j in jobs]
         try:
             return [f.result() for f in futures]
+        except BrokenProcessPool:
+            raise SimError("an evaluation worker process died (crash or out of memory)",
+                           hint="rerun with --workers 1 to see the failure in this process")
         finally:
             for f in futures:
                 f.cancel()

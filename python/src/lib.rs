@@ -1,0 +1,104 @@
+//! `dmpel_py._native`: the policy runtime ([`dmpel::learn::runtime::PolicyRuntime`]) as a Python
+//! class, for closed-loop evaluation in LIBERO (`tools/dmpel-sim eval`).
+//!
+//! The Python package (`pysrc/dmpel_py`) checks numpy arrays and hands this module plain
+//! buffers: images as `bytes` (H×W×3 u8, row-major), joint and gripper positions as lists. The
+//! GIL is released while the runtime loads a checkpoint or computes an action, so the evaluation
+//! loop's other threads keep running.
+
+use std::path::Path;
+
+use dmpel::learn::runtime::{PolicyRuntime, RuntimeOptions};
+use pyo3::exceptions::{PyRuntimeError, PyValueError};
+use pyo3::prelude::*;
+
+const JOINTS: usize = 7;
+const GRIPPER: usize = 2;
+
+fn runtime_err(e: anyhow::Error) -> PyErr {
+    PyRuntimeError::new_err(format!("{e:#}"))
+}
+
+/// A loaded checkpoint and its episode state.
+#[pyclass(module = "dmpel_py._native", name = "Policy")]
+struct Policy {
+    runtime: PolicyRuntime,
+    checkpoint: String,
+}
+
+#[pymethods]
+impl Policy {
+    #[new]
+    #[pyo3(signature = (checkpoint_dir, t_syn = 1, top_k = None))]
+    fn new(py: Python<'_>, checkpoint_dir: &str, t_syn: usize, top_k: Option<usize>) -> PyResult<Self> {
+        if t_syn == 0 {
+            return Err(PyValueError::new_err("t_syn must be at least 1"));
+        }
+        if top_k == Some(0) {
+            return Err(PyValueError::new_err("top_k must be at least 1"));
+        }
+        let opts = RuntimeOptions { t_syn, top_k, ..RuntimeOptions::default() };
+        let runtime = py.detach(|| PolicyRuntime::load(Path::new(checkpoint_dir), opts)).map_err(runtime_err)?;
+        Ok(Self { runtime, checkpoint: checkpoint_dir.to_string() })
+    }
+
+    /// Start an episode with the task instruction and the lifelong slot.
+    fn reset(&mut self, instruction: &str, slot: usize) -> PyResult<()> {
+        self.runtime.reset(instruction, slot).map_err(runtime_err)
+    }
+
+    /// One control step: two H×W×3 u8 images, 7 joint and 2 gripper positions; returns 7 floats.
+    #[allow(clippy::too_many_arguments)]
+    fn act(
+        &mut self,
+        py: Python<'_>,
+        agentview: &[u8],
+        eye_in_hand: &[u8],
+        height: usize,
+        width: usize,
+        joint: Vec<f32>,
+        gripper: Vec<f32>,
+    ) -> PyResult<Vec<f32>> {
+        let want = height * width * 3;
+        for (name, buf) in [("agentview", agentview), ("eye_in_hand", eye_in_hand)] {
+            if buf.len() != want {
+                return Err(PyValueError::new_err(format!(
+                    "{name} has {} bytes, expected {height}x{width}x3 = {want}",
+                    buf.len()
+                )));
+            }
+        }
+        if joint.len() != JOINTS {
+            return Err(PyValueError::new_err(format!("joint has {} values, expected {JOINTS}", joint.len())));
+        }
+        if gripper.len() != GRIPPER {
+            return Err(PyValueError::new_err(format!("gripper has {} values, expected {GRIPPER}", gripper.len())));
+        }
+        let runtime = &mut self.runtime;
+        let action = py
+            .detach(|| runtime.act(agentview, eye_in_hand, height, width, &joint, &gripper))
+            .map_err(runtime_err)?;
+        Ok(action.to_vec())
+    }
+
+    /// Router coefficients of the last step, flattened (M, D) row-major; None without a router.
+    fn last_coefficients(&self) -> Option<Vec<f32>> {
+        self.runtime.last_coefficients()
+    }
+
+    /// The policy's sub-module names (the rows of the router coefficients).
+    #[getter]
+    fn submodules(&self) -> Vec<String> {
+        self.runtime.submodules()
+    }
+
+    fn __repr__(&self) -> String {
+        format!("Policy({:?})", self.checkpoint)
+    }
+}
+
+#[pymodule]
+fn _native(m: &Bound<'_, PyModule>) -> PyResult<()> {
+    m.add_class::<Policy>()?;
+    Ok(())
+}
