@@ -75,9 +75,8 @@ impl Policy {
             return Err(PyValueError::new_err(format!("gripper has {} values, expected {GRIPPER}", gripper.len())));
         }
         let runtime = &mut self.runtime;
-        let action = py
-            .detach(|| runtime.act(agentview, eye_in_hand, height, width, &joint, &gripper))
-            .map_err(runtime_err)?;
+        let action =
+            py.detach(|| runtime.act(agentview, eye_in_hand, height, width, &joint, &gripper)).map_err(runtime_err)?;
         Ok(action.to_vec())
     }
 

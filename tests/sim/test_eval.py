@@ -8,6 +8,7 @@ module is tested when it is installed and a checkpoint is at hand.
 
 import json
 import os
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -191,3 +192,92 @@ def test_eval_errors(tmp_path, args, needle):
     r = run_tool("eval", *flat, "--out", out, "--workers", 1)
     _one_error_line(r, needle)
     assert not out.exists() and not os.path.exists(str(out) + ".tmp")
+
+
+# ----------------------------------------------------------------- the Rust policy (dmpel_py)
+
+
+def _binary(name):
+    from conftest import ROOT
+
+    roots = [ROOT / "target"]
+    if os.environ.get("CARGO_TARGET_DIR"):
+        roots.insert(0, Path(os.environ["CARGO_TARGET_DIR"]))
+    for root in roots:
+        for p in (root / "release" / name, root / "debug" / name):
+            if p.is_file() and os.access(p, os.X_OK):
+                return p
+    return None
+
+
+def _have_module():
+    try:
+        import dmpel_py  # noqa: F401
+    except ImportError:
+        return False
+    return True
+
+
+@pytest.fixture(scope="module")
+def tiny_checkpoint(generated, tmp_path_factory):
+    """A pretrained checkpoint from the session's 2 generated demos: convert, then 1 epoch from scratch."""
+    import subprocess
+
+    out_dir, _, _ = generated
+    work = tmp_path_factory.mktemp("ckpt")
+    r = subprocess.run([str(_binary("dmpel-data")), "convert", str(out_dir), "-o", str(work / "prepared")],
+                       capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stderr
+    r = subprocess.run([str(_binary("dmpel-learn")), "pretrain", "--demos-report", str(out_dir / f"{SUITE}_report.json"),
+                        "--prepared", str(work / "prepared"), "--epochs", "1", "--batch", "8", "-o", str(work / "ckpt")],
+                       capture_output=True, text=True, timeout=1200)
+    assert r.returncode == 0, r.stderr
+    return work / "ckpt"
+
+
+needs_runtime = pytest.mark.skipif(
+    not _have_module() or _binary("dmpel-data") is None or _binary("dmpel-learn") is None,
+    reason="needs the dmpel_py module (tools/dmpel-sim setup) and target/{release,debug}/dmpel-{data,learn}",
+)
+
+
+@needs_runtime
+def test_policy_module(tiny_checkpoint):
+    import dmpel_py
+
+    p = dmpel_py.Policy(str(tiny_checkpoint))
+    assert p.submodules == ["vision", "text", "state", "fusion", "temporal", "head"]
+    with pytest.raises(RuntimeError, match="reset"):
+        p.act(np.zeros((128, 128, 3), np.uint8), np.zeros((128, 128, 3), np.uint8), np.zeros(7), np.zeros(2))
+    rng = np.random.default_rng(0)
+    frames = [(rng.integers(0, 256, (128, 128, 3), dtype=np.uint8), rng.integers(0, 256, (128, 128, 3), dtype=np.uint8))
+              for _ in range(3)]
+    runs = []
+    for _ in range(2):  # reset() starts the episode afresh: the same inputs give the same actions
+        p.reset(INSTRUCTION, 0)
+        runs.append([p.act(a, e, np.full(7, 0.1), np.full(2, 0.02)) for a, e in frames])
+    for a in runs[0]:
+        assert a.shape == (7,) and a.dtype == np.float32 and np.all(np.isfinite(a))
+    assert all(np.array_equal(x, y) for x, y in zip(*runs))
+    assert p.last_coefficients() is None  # a pretrained policy has no router
+    with pytest.raises(ValueError, match="uint8"):
+        p.act(frames[0][0].astype(np.float32), frames[0][1], np.zeros(7), np.zeros(2))
+    with pytest.raises(ValueError, match="joint"):
+        p.act(frames[0][0], frames[0][1], np.zeros(6), np.zeros(2))
+    with pytest.raises(RuntimeError, match="neither a lifelong checkpoint"):
+        dmpel_py.Policy(str(tiny_checkpoint.parent))
+
+
+@needs_runtime
+def test_eval_with_checkpoint(tiny_checkpoint, tmp_path):
+    out = tmp_path / "eval.json"
+    r = run_tool("eval", "--policy", tiny_checkpoint, "--suite", SUITE, "--tasks", TASK, "--split", "selection",
+                 "--episodes", 1, "--workers", 1, "--max-steps", 5, "--record-coefficients", "--out", out)
+    assert r.returncode == 0, r.stderr
+    rep = json.loads(out.read_text())
+    assert rep["policy"] == str(tiny_checkpoint) and rep["max_steps"] == 5
+    (task,) = rep["tasks"]
+    assert task["instruction"] == INSTRUCTION
+    # one epoch on two demos does not solve the task in 5 steps
+    assert task["episodes"] == [{"init_state": 0, "success": False, "steps": 5}]
+    assert "coefficients" not in rep  # no router in a pretrained checkpoint
