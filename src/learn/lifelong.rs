@@ -249,6 +249,9 @@ pub struct TaskState {
     pub scores: Vec<f64>,
     pub chosen_epoch: usize,
     pub trainable: usize,
+    /// Every parameter of the policy after the task (base, experts, router).
+    #[serde(default)]
+    pub total: usize,
     pub experts: usize,
     pub replay_samples: usize,
     pub replay_bytes: usize,
@@ -533,7 +536,7 @@ pub fn run(opts: &RunOptions, log: &dyn Fn(String)) -> anyhow::Result<PathBuf> {
         write_atomic(&run.join("last"), &format!("task-{slot:02}\n"))?;
         write_results(&ctx, &tasks, &opts.manifest)?;
     }
-    Ok(run.join("results.json"))
+    write_results(&ctx, &tasks, &opts.manifest)
 }
 
 fn write_atomic(path: &Path, text: &str) -> anyhow::Result<()> {
@@ -841,6 +844,7 @@ fn learn_task(
         }
     }
     ts.experts_per_group = st.policy.experts_per_group();
+    ts.total = total_params(&st)?;
     if method == Method::Ewc {
         // θ* from the chosen checkpoint's values (its vars, after a reload)
         ewc.consolidate(&named_base(&st, method.base_groups())?, per_epoch)?;
@@ -885,6 +889,14 @@ fn learn_task(
         ts.wall_s
     ));
     Ok(st)
+}
+
+/// Every parameter: base weights, experts, router.
+fn total_params(st: &Loaded) -> anyhow::Result<usize> {
+    let base: usize = super::checkpoint::varmap_tensors(&st.varmap)?.values().map(|t| t.elem_count()).sum();
+    let experts: usize = st.policy.expert_tensors().values().map(|t| t.elem_count()).sum();
+    let router: usize = st.router.as_ref().map(|r| r.named_vars().iter().map(|(_, v)| v.elem_count()).sum()).unwrap_or(0);
+    Ok(base + experts + router)
 }
 
 /// Records the policy's library sizes in its checkpoint description.
@@ -976,6 +988,7 @@ fn multitask(ctx: &Ctx, all: &[TaskData], mut st: Loaded, meta: &mut PolicyMeta)
         log(format!("  epoch {epoch}/{} loss {:.4}", cfg.epochs, sum / per_epoch as f64));
     }
     ts.chosen_epoch = cfg.epochs;
+    ts.total = total_params(&st)?;
     meta.slot = all.len() - 1;
     meta.instructions = all.iter().map(|t| t.instruction.clone()).collect();
     let dir = task_dir(ctx.run, all.len() - 1);
@@ -1026,7 +1039,8 @@ fn write_results(ctx: &Ctx, all: &[TaskData], manifest: &Manifest) -> anyhow::Re
         "suite": manifest.suite,
         "tasks": if cfg.method == Method::Multitask { names.clone() } else { names[..n_done].to_vec() },
         "task_ids": if cfg.method == Method::Multitask { ids.clone() } else { ids[..n_done].to_vec() },
-        "params": {"trainable": states.iter().map(|s| s.trainable).collect::<Vec<_>>()},
+        "params": {"trainable": states.iter().map(|s| s.trainable).collect::<Vec<_>>(),
+                   "total": states.last().map(|s| s.total).unwrap_or(0)},
         "wall_s": states.iter().map(|s| (format!("task-{:02}", s.slot), s.wall_s)).collect::<HashMap<_, _>>(),
         "losses": states.iter().map(|s| s.losses.clone()).collect::<Vec<_>>(),
     });
