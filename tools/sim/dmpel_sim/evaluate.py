@@ -413,6 +413,8 @@ def evaluate(suite, task_ids, split, episodes, policy_spec, policy_label, out, s
             jobs.append({"suite": suite, "task": tid, "init_state": first + i, "slot": slot, "max_steps": limit,
                          "seed": seed, "policy": policy_spec, "video": video,
                          "record": bool(record_coefficients and k == 0 and i == 0)})
+    if workers > 1:
+        _POLICIES.clear()  # the workers load their own
     t0 = time.time()
     pool = _Pool(workers)
     try:
