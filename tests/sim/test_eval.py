@@ -281,3 +281,37 @@ def test_eval_with_checkpoint(tiny_checkpoint, tmp_path):
     # one epoch on two demos does not solve the task in 5 steps
     assert task["episodes"] == [{"init_state": 0, "success": False, "steps": 5}]
     assert "coefficients" not in rep  # no router in a pretrained checkpoint
+
+
+@needs_runtime
+def test_lifelong_run_evaluates_through_the_harness(generated, tiny_checkpoint, tmp_path):
+    """dmpel-learn lifelong (DMPEL, 1 epoch) with --sim tools/dmpel-sim: closed-loop selection and report
+    evaluations run through this harness, and the router coefficients of a real checkpoint are recorded."""
+    import subprocess
+
+    from conftest import TOOL
+
+    out_dir, _, _ = generated
+    prepared = tiny_checkpoint.parent / "prepared"
+    caches = tmp_path / "caches"
+    r = subprocess.run([str(_binary("dmpel-data")), "cache-embeddings", "--weights", str(tiny_checkpoint), str(prepared),
+                        "--cache-dir", str(caches)], capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stderr
+    run = tmp_path / "run"
+    steps = 6
+    r = subprocess.run([str(_binary("dmpel-learn")), "lifelong", "--demos-report", str(out_dir / f"{SUITE}_report.json"),
+                        "--prepared", str(prepared), "--caches", str(caches), "--pretrained", str(tiny_checkpoint),
+                        "--method", "dmpel", "--epochs", "1", "--batch", "8", "--selection", "closed-loop",
+                        "--eval-every", "1", "--sim", str(TOOL), "--sim-workers", "1", "--selection-episodes", "1",
+                        "--report-episodes", "1", "--max-steps", str(steps), "-o", str(run)],
+                       capture_output=True, text=True, timeout=1200)
+    assert r.returncode == 0, r.stderr
+    rep = json.loads((run / "task-00" / "eval-report.json").read_text())
+    assert rep["split"] == "report" and rep["tasks"][0]["episodes"][0]["init_state"] == 25
+    coeffs = rep["coefficients"]
+    assert (coeffs["task_id"], coeffs["init_state"]) == (TASK, 25)
+    assert len(coeffs["steps"]) == steps
+    # one expert per sub-module after the first task: (M, D) = (6, 1)
+    assert all(len(c) == 6 and all(np.isfinite(c)) for c in coeffs["steps"])
+    results = json.loads((run / "results.json").read_text())
+    assert results["selection"]["source"] == "closed-loop"
