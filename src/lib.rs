@@ -6,6 +6,7 @@ pub mod convert;
 pub mod embed;
 pub mod format;
 pub mod learn;
+pub mod lerobot;
 pub mod libero;
 pub mod metrics;
 pub mod report;

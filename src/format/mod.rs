@@ -4,6 +4,7 @@
 pub mod attrs;
 pub mod cdr;
 pub mod dtype;
+pub mod image;
 pub mod msgs;
 pub mod reader;
 pub mod writer;
@@ -35,6 +36,13 @@ pub mod meta {
     pub const HDF5_DATA_ATTRS: &str = "hdf5.data_attrs";
     /// Attributes of the source's root group, when it has any.
     pub const HDF5_ROOT_ATTRS: &str = "hdf5.root_attrs";
+    /// `json`: a LeRobot source's `meta/info.json`, verbatim.
+    pub const LEROBOT_INFO: &str = "lerobot.info";
+    /// `json`: a LeRobot source's statistics (`meta/stats.json`, or for v2.1 the
+    /// `episodes_stats.jsonl` entries of the file's episodes as a list).
+    pub const LEROBOT_STATS: &str = "lerobot.stats";
+    /// `json`: the source files a LeRobot output was converted from, `[{path, bytes, sha256}]`.
+    pub const LEROBOT_FILES: &str = "lerobot.files";
 }
 
 /// Gap between the end of one episode and the start of the next on the timeline.
@@ -59,18 +67,26 @@ pub struct KeySpec {
     pub dtype: DType,
     /// Shape of one step (the source shape without its leading step axis).
     pub shape: Vec<usize>,
+    /// Camera frames carried as the source's encoded images (`sensor_msgs/msg/CompressedImage`,
+    /// PNG or JPEG bytes as stored) instead of rgb8; readers decode them to `shape`.
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub compressed: bool,
 }
 
 impl KeySpec {
     pub fn new(key: &str, dtype: DType, shape: Vec<usize>) -> KeySpec {
-        KeySpec { key: key.to_string(), topic: topic_for_key(key), dtype, shape }
+        KeySpec { key: key.to_string(), topic: topic_for_key(key), dtype, shape, compressed: false }
     }
 
     /// How this key is carried: camera frames as images, the robot's joint and gripper
     /// vectors as joint states, everything else as typed arrays.
     pub fn message_kind(&self) -> MessageKind {
         if self.dtype == DType::Uint8 && self.shape.len() == 3 && self.shape[2] == 3 {
-            MessageKind::Image
+            if self.compressed {
+                MessageKind::CompressedImage
+            } else {
+                MessageKind::Image
+            }
         } else if self.dtype == DType::Float64
             && self.shape.len() == 1
             && joint_names(&self.key, self.shape[0]).is_some()
@@ -94,7 +110,7 @@ impl KeySpec {
 
     /// Whether the channel shares its chunks with the other low-dimensional channels.
     pub fn is_low_dim(&self) -> bool {
-        self.message_kind() != MessageKind::Image
+        !self.message_kind().is_camera()
     }
 }
 

@@ -54,8 +54,11 @@ pub struct PolicyMeta {
     pub format: String,
     pub method: String,
     pub policy: PolicyConfig,
-    /// Experts per adapted layer.
+    /// Experts per adapted layer (the largest sub-module's count).
     pub experts: usize,
+    /// Experts per layer of each sub-module when pruning made them differ; empty: all `experts`.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub experts_per_group: Vec<usize>,
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub router: Option<RouterConfig>,
     /// Coefficients are one-hot at the oracle slot (TAIL), not routed.
@@ -131,18 +134,26 @@ pub fn build(cfg: &PolicyConfig, device: &Device) -> anyhow::Result<(VarMap, Pol
 pub fn read_pretrained_config(dir: &Path) -> anyhow::Result<PretrainedConfig> {
     let p = dir.join(crate::embed::CONFIG_FILE);
     let text = std::fs::read_to_string(&p).with_context(|| format!("{}: cannot read", p.display()))?;
-    let c: PretrainedConfig = serde_json::from_str(&text).with_context(|| format!("{}: not a policy config", p.display()))?;
+    let c: PretrainedConfig =
+        serde_json::from_str(&text).with_context(|| format!("{}: not a policy config", p.display()))?;
     if c.format != crate::embed::POLICY_FORMAT {
         bail!("{}: format is `{}`, expected `{}`", p.display(), c.format, crate::embed::POLICY_FORMAT);
     }
     Ok(c)
 }
 
-/// Loads the policy part of a pretrained checkpoint (no experts, no router).
-pub fn load_pretrained(dir: &Path, device: &Device) -> anyhow::Result<(PretrainedConfig, Loaded)> {
-    let cfg = read_pretrained_config(dir)?;
+/// Loads the policy part of a pretrained checkpoint (no experts, no router); with
+/// `tap_block`, the image tower's blocks from it on join the policy (the tap path).
+pub fn load_pretrained(
+    dir: &Path,
+    device: &Device,
+    tap_block: Option<usize>,
+) -> anyhow::Result<(PretrainedConfig, Loaded)> {
+    let mut cfg = read_pretrained_config(dir)?;
+    cfg.policy.tap_block = tap_block;
     let w = dir.join(crate::embed::WEIGHTS_FILE);
-    let tensors = candle_core::safetensors::load(&w, device).with_context(|| format!("{}: cannot read", w.display()))?;
+    let tensors =
+        candle_core::safetensors::load(&w, device).with_context(|| format!("{}: cannot read", w.display()))?;
     let (varmap, policy) = build(&cfg.policy, device)?;
     load_varmap(&varmap, &tensors, &w)?;
     Ok((cfg, Loaded { varmap, policy, router: None }))
@@ -162,13 +173,15 @@ pub fn read_meta(dir: &Path) -> anyhow::Result<PolicyMeta> {
 pub fn load_lifelong(dir: &Path, device: &Device) -> anyhow::Result<(PolicyMeta, Loaded)> {
     let meta = read_meta(dir)?;
     let w = dir.join(POLICY_WEIGHTS);
-    let tensors = candle_core::safetensors::load(&w, device).with_context(|| format!("{}: cannot read", w.display()))?;
+    let tensors =
+        candle_core::safetensors::load(&w, device).with_context(|| format!("{}: cannot read", w.display()))?;
     let (varmap, mut policy) = build(&meta.policy, device)?;
     load_varmap(&varmap, &tensors, &w)?;
     let names: Vec<String> =
         policy.groups().into_iter().flat_map(|g| g.layers.into_iter().map(|(n, _)| n)).collect::<Vec<_>>();
-    for (name, (_, layer)) in names.iter().zip(policy.lora_layers_mut()) {
-        for j in 0..meta.experts {
+    for (name, (group, layer)) in names.iter().zip(policy.lora_layers_mut()) {
+        let n = meta.experts_per_group.get(group).copied().unwrap_or(meta.experts);
+        for j in 0..n {
             let get = |part: &str| -> anyhow::Result<Tensor> {
                 let key = format!("{name}.experts.{j}.{part}");
                 tensors.get(&key).cloned().with_context(|| format!("{}: no tensor `{key}`", w.display()))

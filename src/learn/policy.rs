@@ -32,6 +32,7 @@ use super::gmm::{gmm_nll, mode_mean};
 use super::lora::{LoraConfig, LoraLinear};
 use super::ops::{gelu, layer_norm};
 use super::rng::SplitMix64;
+use super::tap::TapBlocks;
 use super::{shape_err, Result};
 use crate::embed::clip::ClipConfig;
 
@@ -75,6 +76,10 @@ pub struct PolicyConfig {
     pub bias_experts: bool,
     /// The encoders' configuration (CLIP layout).
     pub clip: ClipConfig,
+    /// The tap path: image-tower blocks from this one on run in the policy, with
+    /// experts on q and v, from cached tokens ([`super::tap`]). None: cached embeddings.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub tap_block: Option<usize>,
 }
 
 impl PolicyConfig {
@@ -102,6 +107,7 @@ impl PolicyConfig {
             text_dim: clip.projection_dim,
             bias_experts: false,
             clip,
+            tap_block: None,
         }
     }
 
@@ -147,6 +153,7 @@ impl PolicyConfig {
             text_dim: clip.projection_dim,
             bias_experts: false,
             clip,
+            tap_block: None,
         }
     }
 
@@ -171,10 +178,13 @@ struct TemporalLayer {
 }
 
 /// Inputs of one batch, encoders already applied: per camera (B, T, image_dim), text
-/// (B, text_dim), joint (B, T, 7), gripper (B, T, 2).
+/// (B, text_dim), joint (B, T, 7), gripper (B, T, 2). The router's input always comes
+/// from the final embeddings (`images`), also on the tap path.
 #[derive(Clone, Debug)]
 pub struct Inputs {
     pub images: Vec<Tensor>,
+    /// Tap path: per camera the tokens entering the tap block, (B, T, S, hidden).
+    pub taps: Option<Vec<Tensor>>,
     pub text: Tensor,
     pub joint: Tensor,
     pub gripper: Tensor,
@@ -243,6 +253,7 @@ impl GmmOut {
 /// The base policy with its expert libraries.
 pub struct Policy {
     pub cfg: PolicyConfig,
+    pub tap: Option<TapBlocks>,
     pub vision: Vec<LoraLinear>,
     pub text: LoraLinear,
     pub joint: LoraLinear,
@@ -274,11 +285,8 @@ impl Policy {
             LoraLinear::new(vb, c, true)
         };
         let vv = vb.pp("vision");
-        let vision = cfg
-            .cameras
-            .iter()
-            .map(|c| lora(vv.pp(camera_name(c)), cfg.image_dim, e))
-            .collect::<Result<Vec<_>>>()?;
+        let vision =
+            cfg.cameras.iter().map(|c| lora(vv.pp(camera_name(c)), cfg.image_dim, e)).collect::<Result<Vec<_>>>()?;
         let text = lora(vb.pp("text").pp("proj"), cfg.text_dim, cfg.text_dim)?;
         let joint = lora(vb.pp("state").pp("joint"), cfg.joint_dim, e)?;
         let gripper = lora(vb.pp("state").pp("gripper"), cfg.gripper_dim, e)?;
@@ -317,13 +325,22 @@ impl Policy {
         let ln_f = ln(tv.pp("ln_f"))?;
         let hv = vb.pp("head");
         let (h, k, a) = (cfg.head_hidden, cfg.modes, cfg.action_dim);
-        let head = vec![
-            lora(hv.pp("l1"), e, h)?,
-            lora(hv.pp("l2"), h, h)?,
-            lora(hv.pp("out"), h, 2 * k * a + k)?,
-        ];
+        let head = vec![lora(hv.pp("l1"), e, h)?, lora(hv.pp("l2"), h, h)?, lora(hv.pp("out"), h, 2 * k * a + k)?];
         let device = pos.device().clone();
-        Ok(Policy { cfg, vision, text, joint, gripper, film, pos, kinds, layers, ln_f, head, device })
+        let tap = match cfg.tap_block {
+            Some(n) => {
+                let layers = cfg.clip.vision_config.num_hidden_layers;
+                if n >= layers {
+                    return Err(shape_err(
+                        "policy",
+                        format!("tap block {n}: the image tower has blocks 0..{}", layers - 1),
+                    ));
+                }
+                Some(TapBlocks::new(vb.pp("encoders").pp("clip"), &cfg.clip.vision_config, n, cfg.rank_clip)?)
+            }
+            None => None,
+        };
+        Ok(Policy { cfg, tap, vision, text, joint, gripper, film, pos, kinds, layers, ln_f, head, device })
     }
 
     pub fn device(&self) -> &Device {
@@ -332,7 +349,14 @@ impl Policy {
 
     /// Every adapted layer, by sub-module, with its checkpoint name.
     pub fn groups(&self) -> Vec<GroupLayers<'_>> {
-        let mut g: Vec<GroupLayers> = (0..SUBMODULES.len()).map(|group| GroupLayers { group, layers: vec![] }).collect();
+        let mut g: Vec<GroupLayers> =
+            (0..SUBMODULES.len()).map(|group| GroupLayers { group, layers: vec![] }).collect();
+        if let Some(tap) = &self.tap {
+            let layers = tap.blocks.iter().flat_map(|b| [&b.q, &b.v]);
+            for (n, l) in tap.layer_names().into_iter().zip(layers) {
+                g[VISION].layers.push((n, l));
+            }
+        }
         for (c, l) in self.cfg.cameras.iter().zip(&self.vision) {
             g[VISION].layers.push((format!("vision.{}", camera_name(c)), l));
         }
@@ -354,6 +378,12 @@ impl Policy {
     /// Every adapted layer, mutable, in the order of [`Policy::groups`].
     pub fn lora_layers_mut(&mut self) -> Vec<(usize, &mut LoraLinear)> {
         let mut out: Vec<(usize, &mut LoraLinear)> = Vec::new();
+        if let Some(tap) = &mut self.tap {
+            for b in &mut tap.blocks {
+                out.push((VISION, &mut b.q));
+                out.push((VISION, &mut b.v));
+            }
+        }
         for l in &mut self.vision {
             out.push((VISION, l));
         }
@@ -378,6 +408,9 @@ impl Policy {
         for (g, l) in self.lora_layers_mut() {
             l.train_base = on(g);
         }
+        if let Some(tap) = &mut self.tap {
+            tap.set_trainable(on(VISION));
+        }
         let t = on(TEMPORAL);
         for l in &mut self.layers {
             l.attn.k.trainable = t;
@@ -387,9 +420,24 @@ impl Policy {
         }
     }
 
-    /// Experts per layer (the same in every layer: one per task, minus pruned ones).
+    /// Experts per layer (one per task; the largest group's count after pruning).
     pub fn experts(&self) -> usize {
-        self.text.library.len()
+        self.experts_per_group().into_iter().max().unwrap_or(0)
+    }
+
+    /// Experts per layer of every sub-module (equal unless pruning removed some).
+    pub fn experts_per_group(&self) -> Vec<usize> {
+        self.groups().iter().map(|g| g.layers.first().map(|(_, l)| l.library.len()).unwrap_or(0)).collect()
+    }
+
+    /// Pruning: removes experts `removed` (library indices) from every layer of `group`.
+    pub fn remove_experts(&mut self, group: usize, removed: &[usize]) -> Result<()> {
+        for (g, l) in self.lora_layers_mut() {
+            if g == group {
+                l.library.remove_frozen(removed)?;
+            }
+        }
+        Ok(())
     }
 
     /// Adds one expert to every adapted layer (A orthogonal to the layer's others, B = 0).
@@ -418,17 +466,35 @@ impl Policy {
         }
         let d = self.experts();
         let groups: Vec<Tensor> = match c {
-            Some(c) if d > 0 => (0..SUBMODULES.len()).map(|g| c.narrow(1, g * d, d)).collect::<candle_core::Result<_>>()?,
+            Some(c) if d > 0 => {
+                (0..SUBMODULES.len()).map(|g| c.narrow(1, g * d, d)).collect::<candle_core::Result<_>>()?
+            }
             _ => vec![Tensor::zeros((b, 1), DType::F32, &self.device)?; SUBMODULES.len()],
         };
         let e = cfg.embed;
         let text = self.text.forward(&x.text, &groups[TEXT])?; // (B, text_dim)
-        let mut tokens = vec![
-            self.joint.forward(&x.joint, &groups[STATE])?,
-            self.gripper.forward(&x.gripper, &groups[STATE])?,
-        ];
-        for (l, im) in self.vision.iter().zip(&x.images) {
-            tokens.push(l.forward(im, &groups[VISION])?);
+        let mut tokens =
+            vec![self.joint.forward(&x.joint, &groups[STATE])?, self.gripper.forward(&x.gripper, &groups[STATE])?];
+        match (&self.tap, &x.taps) {
+            (Some(tap), Some(taps)) => {
+                // the vision group's coefficients, one row per (sample, step)
+                let cv = &groups[VISION];
+                let de = cv.dim(1)?;
+                let cv = cv.unsqueeze(1)?.broadcast_as((b, t, de))?.contiguous()?.reshape((b * t, de))?;
+                for (l, tk) in self.vision.iter().zip(taps) {
+                    let (_, _, s, h) = tk.dims4()?;
+                    let pooled = tap.forward(&tk.reshape((b * t, s, h))?, &cv)?.reshape((b, t, h))?;
+                    tokens.push(l.forward(&pooled, &groups[VISION])?);
+                }
+            }
+            (Some(_), None) => {
+                return Err(shape_err("policy", "the tap path needs the tapped tokens (cache --tap-block)"))
+            }
+            _ => {
+                for (l, im) in self.vision.iter().zip(&x.images) {
+                    tokens.push(l.forward(im, &groups[VISION])?);
+                }
+            }
         }
         let n = tokens.len();
         let x0 = Tensor::stack(&tokens, 2)?; // (B, T, N, E)
@@ -439,7 +505,8 @@ impl Policy {
         for layer in &self.layers {
             let a = layer.attn.forward(&layer_norm(&h, &layer.ln1.0, &layer.ln1.1, 1e-5)?, &groups[TEMPORAL])?;
             h = (h + drop(&a, cfg.dropout, dropout.as_deref_mut())?)?;
-            let m = layer.fc2.forward(&gelu(&layer.fc1.forward(&layer_norm(&h, &layer.ln2.0, &layer.ln2.1, 1e-5)?)?)?)?;
+            let m =
+                layer.fc2.forward(&gelu(&layer.fc1.forward(&layer_norm(&h, &layer.ln2.0, &layer.ln2.1, 1e-5)?)?)?)?;
             h = (h + drop(&m, cfg.dropout, dropout.as_deref_mut())?)?;
         }
         let h = layer_norm(&h, &self.ln_f.0, &self.ln_f.1, 1e-5)?;

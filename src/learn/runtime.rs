@@ -40,6 +40,8 @@ impl Default for RuntimeOptions {
 
 struct Step {
     images: Vec<Vec<f32>>,
+    /// Tap path: per camera the (S, hidden) tokens entering the tap block.
+    taps: Vec<Vec<f32>>,
     joint: Vec<f32>,
     gripper: Vec<f32>,
 }
@@ -67,12 +69,13 @@ impl PolicyRuntime {
         let (meta, loaded) = if checkpoint_dir.join(POLICY_JSON).is_file() {
             load_lifelong(checkpoint_dir, dev)?
         } else if checkpoint_dir.join(crate::embed::CONFIG_FILE).is_file() {
-            let (pc, loaded) = load_pretrained(checkpoint_dir, dev)?;
+            let (pc, loaded) = load_pretrained(checkpoint_dir, dev, None)?;
             let meta = PolicyMeta {
                 format: LIFELONG_FORMAT.into(),
                 method: "pretrained".into(),
                 policy: pc.policy.clone(),
                 experts: 0,
+                experts_per_group: Vec::new(),
                 router: None,
                 oracle: false,
                 fixed_coefficients: false,
@@ -86,7 +89,10 @@ impl PolicyRuntime {
             };
             (meta, loaded)
         } else {
-            bail!("{}: neither a lifelong checkpoint ({POLICY_JSON}) nor a pretrained one (config.json)", checkpoint_dir.display());
+            bail!(
+                "{}: neither a lifelong checkpoint ({POLICY_JSON}) nor a pretrained one (config.json)",
+                checkpoint_dir.display()
+            );
         };
         let files = crate::embed::locate(Some(&meta.encoder))
             .with_context(|| format!("the encoders of {}", checkpoint_dir.display()))?;
@@ -134,7 +140,8 @@ impl PolicyRuntime {
         Ok(())
     }
 
-    fn embed(&mut self, rgb: &[u8], height: usize, width: usize) -> anyhow::Result<Vec<f32>> {
+    /// One frame → (pooled embedding, tapped tokens when the policy taps a block).
+    fn embed(&mut self, rgb: &[u8], height: usize, width: usize) -> anyhow::Result<(Vec<f32>, Vec<f32>)> {
         if rgb.len() != height * width * 3 {
             bail!("image has {} bytes, expected {height}x{width}x3", rgb.len());
         }
@@ -153,11 +160,17 @@ impl PolicyRuntime {
         pre.frame_into(rgb, &mut px);
         let s = pre.side;
         let pixels = Tensor::from_vec(px, (1, 3, s, s), &self.opts.device)?;
-        let mut v: Vec<f32> = self.encoder.vision.forward(&pixels, None)?.pooled.flatten_all()?.to_vec1()?;
+        let out = self.encoder.vision.forward(&pixels, self.meta.policy.tap_block)?;
+        let mut v: Vec<f32> = out.pooled.flatten_all()?.to_vec1()?;
+        let mut tap: Vec<f32> = match out.tap {
+            Some(t) => t.flatten_all()?.to_vec1()?,
+            None => Vec::new(),
+        };
         if self.meta.cache_dtype == "f16" {
             round_f16(&mut v);
+            round_f16(&mut tap);
         }
-        Ok(v)
+        Ok((v, tap))
     }
 
     /// One control step: images H×W×3 rgb8 as LIBERO's env returns them, joint (7),
@@ -177,26 +190,51 @@ impl PolicyRuntime {
             bail!("this policy has {} cameras; the runtime feeds two", cfg.cameras.len());
         }
         if joint.len() != cfg.joint_dim || gripper.len() != cfg.gripper_dim {
-            bail!("joint has {} values, gripper {}; expected {} and {}", joint.len(), gripper.len(), cfg.joint_dim, cfg.gripper_dim);
+            bail!(
+                "joint has {} values, gripper {}; expected {} and {}",
+                joint.len(),
+                gripper.len(),
+                cfg.joint_dim,
+                cfg.gripper_dim
+            );
         }
-        let images = vec![self.embed(agentview, height, width)?, self.embed(eye_in_hand, height, width)?];
-        self.history.push_back(Step { images, joint: joint.to_vec(), gripper: gripper.to_vec() });
+        let (a, ta) = self.embed(agentview, height, width)?;
+        let (e, te) = self.embed(eye_in_hand, height, width)?;
+        self.history.push_back(Step {
+            images: vec![a, e],
+            taps: vec![ta, te],
+            joint: joint.to_vec(),
+            gripper: gripper.to_vec(),
+        });
         while self.history.len() > cfg.context {
             self.history.pop_front();
         }
         let t = self.history.len();
         let dev = &self.opts.device;
-        let cat = |f: &dyn Fn(&Step) -> &[f32]| -> Vec<f32> { self.history.iter().flat_map(|s| f(s).to_vec()).collect() };
+        let cat =
+            |f: &dyn Fn(&Step) -> &[f32]| -> Vec<f32> { self.history.iter().flat_map(|s| f(s).to_vec()).collect() };
         let images = (0..cfg.cameras.len())
             .map(|c| Tensor::from_vec(cat(&|s: &Step| &s.images[c]), (1, t, cfg.image_dim), dev))
             .collect::<candle_core::Result<Vec<_>>>()?;
+        let taps = match cfg.tap_block {
+            Some(_) => {
+                let s = self.history.back().map(|st| st.taps[0].len() / cfg.image_dim).unwrap_or(0);
+                Some(
+                    (0..cfg.cameras.len())
+                        .map(|c| Tensor::from_vec(cat(&|st: &Step| &st.taps[c]), (1, t, s, cfg.image_dim), dev))
+                        .collect::<candle_core::Result<Vec<_>>>()?,
+                )
+            }
+            None => None,
+        };
         let inputs = Inputs {
             images,
+            taps,
             text: Tensor::from_vec(text, (1, cfg.text_dim), dev)?,
             joint: Tensor::from_vec(cat(&|s: &Step| &s.joint), (1, t, cfg.joint_dim), dev)?,
             gripper: Tensor::from_vec(cat(&|s: &Step| &s.gripper), (1, t, cfg.gripper_dim), dev)?,
         };
-        if self.steps % self.opts.t_syn == 0 || self.coefficients.is_none() {
+        if self.steps.is_multiple_of(self.opts.t_syn) || self.coefficients.is_none() {
             let mask = Tensor::ones((1, t), candle_core::DType::F32, dev)?;
             let r = inputs.router_input(&mask)?;
             self.coefficients =

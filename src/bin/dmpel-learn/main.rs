@@ -88,7 +88,13 @@ impl OptimArgs {
             "one-cycle" => Schedule::one_cycle(),
             s => return Err(UsageError(format!("--schedule `{s}`: expected cosine or one-cycle")).into()),
         };
-        Ok(OptimConfig { lr: self.lr, weight_decay: self.weight_decay, clip: self.grad_clip, schedule, ..Default::default() })
+        Ok(OptimConfig {
+            lr: self.lr,
+            weight_decay: self.weight_decay,
+            clip: self.grad_clip,
+            schedule,
+            ..Default::default()
+        })
     }
 }
 
@@ -146,6 +152,12 @@ struct LifelongArgs {
     replay_ratio: f64,
     #[arg(long, default_value_t = 10)]
     replay_epochs: usize,
+    /// Pruning threshold ξ on the accumulated coefficient (the paper: 0.01); default: no pruning
+    #[arg(long)]
+    prune_threshold: Option<f64>,
+    /// Prune every this many tasks (the paper: 10 in its 30-task run)
+    #[arg(long, default_value_t = 1)]
+    prune_every: usize,
     /// ER: fraction of each task's windows kept
     #[arg(long, default_value_t = 0.2)]
     er_fraction: f64,
@@ -153,6 +165,10 @@ struct LifelongArgs {
     ewc_gamma: f64,
     #[arg(long, default_value_t = 5e4)]
     ewc_lambda: f64,
+    /// The tap path: the image tower's blocks from N on train with experts on q and v,
+    /// from caches computed with `cache-embeddings --tap-block N`
+    #[arg(long)]
+    tap_block: Option<usize>,
     /// The closed-loop evaluator (`tools/dmpel-sim`); with it, every task is evaluated after training
     #[arg(long)]
     sim: Option<PathBuf>,
@@ -230,6 +246,9 @@ fn lifelong_cmd(a: LifelongArgs) -> anyhow::Result<PathBuf> {
     c.er_fraction = a.er_fraction;
     c.ewc_gamma = a.ewc_gamma;
     c.ewc_lambda = a.ewc_lambda;
+    c.tap_block = a.tap_block;
+    c.prune_threshold = a.prune_threshold;
+    c.prune_every = a.prune_every;
     let manifest = a.data.manifest(true)?;
     if a.selection == Selection::ClosedLoop && a.sim.is_none() {
         return Err(UsageError("--selection closed-loop needs --sim (the evaluator, tools/dmpel-sim)".into()).into());
@@ -258,20 +277,16 @@ fn lifelong_cmd(a: LifelongArgs) -> anyhow::Result<PathBuf> {
 }
 
 fn report_cmd(a: ReportArgs) -> anyhow::Result<PathBuf> {
-    let _ = (&a.runs, &a.stages, &a.out);
-    anyhow::bail!("TEMP-MERGE: report not merged yet")
-}
-
-#[cfg(test)]
-mod tests {
-    #[test]
-    fn cli_is_consistent() {
-        use clap::CommandFactory;
-        super::Cli::command().debug_assert();
-    }
+    Ok(dmpel::report::write_report(&a.runs, a.stages.as_deref(), &a.out)?)
 }
 
 fn main() -> ExitCode {
+    // candle's CPU thread pool spins on barriers between small ops; with two cores (and
+    // the simulator's workers beside it) one thread is several times faster for these
+    // model sizes (benches/learn.rs). An explicit CANDLE_NUM_THREADS wins.
+    if std::env::var_os("CANDLE_NUM_THREADS").is_none() {
+        std::env::set_var("CANDLE_NUM_THREADS", "1");
+    }
     let cli = Cli::parse();
     let out = match cli.command {
         Command::Pretrain(a) => pretrain_cmd(a),
@@ -291,5 +306,14 @@ fn main() -> ExitCode {
                 ExitCode::FAILURE
             }
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    #[test]
+    fn cli_is_consistent() {
+        use clap::CommandFactory;
+        super::Cli::command().debug_assert();
     }
 }
