@@ -895,7 +895,8 @@ fn learn_task(
 fn total_params(st: &Loaded) -> anyhow::Result<usize> {
     let base: usize = super::checkpoint::varmap_tensors(&st.varmap)?.values().map(|t| t.elem_count()).sum();
     let experts: usize = st.policy.expert_tensors().values().map(|t| t.elem_count()).sum();
-    let router: usize = st.router.as_ref().map(|r| r.named_vars().iter().map(|(_, v)| v.elem_count()).sum()).unwrap_or(0);
+    let router: usize =
+        st.router.as_ref().map(|r| r.named_vars().iter().map(|(_, v)| v.elem_count()).sum()).unwrap_or(0);
     Ok(base + experts + router)
 }
 
@@ -974,6 +975,13 @@ fn multitask(ctx: &Ctx, all: &[TaskData], mut st: Loaded, meta: &mut PolicyMeta)
     let mut drop_rng = SplitMix64::new(cfg.seed ^ 0x4d55);
     let mut ts = TaskState { slot: all.len() - 1, epochs: cfg.epochs, trainable, ..Default::default() };
     log(format!("== multitask: {} tasks, {} windows, trainable {trainable}", all.len(), train.len()));
+    meta.slot = all.len() - 1;
+    meta.instructions = all.iter().map(|t| t.instruction.clone()).collect();
+    let seen: Vec<(usize, usize)> = all.iter().enumerate().map(|(k, t)| (t.spec.task_id, k)).collect();
+    let held: Vec<Sample> = all.iter().enumerate().flat_map(|(k, t)| split_samples(cfg, k, t).1).collect();
+    let tmp = ctx.run.join(".multitask.epochs");
+    let _ = std::fs::remove_dir_all(&tmp);
+    let mut best: Option<(f64, usize)> = None;
     for epoch in 1..=cfg.epochs {
         shuffle(&mut train, &mut rng);
         let mut sum = 0.0;
@@ -986,18 +994,45 @@ fn multitask(ctx: &Ctx, all: &[TaskData], mut st: Loaded, meta: &mut PolicyMeta)
         }
         ts.losses.push(sum / per_epoch as f64);
         log(format!("  epoch {epoch}/{} loss {:.4}", cfg.epochs, sum / per_epoch as f64));
+        // selection, as for the lifelong methods: every `eval_every` epochs, the mean over
+        // all tasks (selection set, or held-out NLL), the earliest best kept
+        if epoch % cfg.eval_every.max(1) == 0 || epoch == cfg.epochs {
+            let dir = tmp.join(format!("epoch-{epoch:02}"));
+            let score = match cfg.selection {
+                Selection::ClosedLoop => {
+                    let eval = cfg.eval.as_ref().context("--selection closed-loop needs the evaluator (--sim)")?;
+                    save_lifelong(&dir, meta, &st)?;
+                    let (rates, _) = closed_loop(ctx, eval, &dir, &seen, "selection", eval.selection_episodes, false)?;
+                    rates.iter().sum::<f64>() / rates.len() as f64
+                }
+                Selection::HeldoutNll => {
+                    save_lifelong(&dir, meta, &st)?;
+                    -heldout_nll(&st.policy, Method::Multitask, None, &refs, &slots, &held, dev)?
+                }
+                Selection::Last => 0.0,
+            };
+            ts.evaluated_epochs.push(epoch);
+            ts.scores.push(if cfg.selection == Selection::HeldoutNll { -score } else { score });
+            if best.is_none_or(|(s, _)| score > s) || cfg.selection == Selection::Last {
+                best = Some((score, epoch));
+            }
+        }
     }
-    ts.chosen_epoch = cfg.epochs;
+    let chosen = best.map(|b| b.1).unwrap_or(cfg.epochs);
+    if chosen != cfg.epochs && cfg.selection != Selection::Last {
+        let (_, l) = load_lifelong(&tmp.join(format!("epoch-{chosen:02}")), dev)?;
+        st = l;
+        log(format!("  chose epoch {chosen}"));
+    }
+    let _ = std::fs::remove_dir_all(&tmp);
+    ts.chosen_epoch = chosen;
     ts.total = total_params(&st)?;
-    meta.slot = all.len() - 1;
-    meta.instructions = all.iter().map(|t| t.instruction.clone()).collect();
     let dir = task_dir(ctx.run, all.len() - 1);
     let tmpdir = dir.with_extension("tmp");
     let _ = std::fs::remove_dir_all(&tmpdir);
     save_lifelong(&tmpdir, meta, &st)?;
     ts.wall_s = t0.elapsed().as_secs_f64();
     if let Some(eval) = &cfg.eval {
-        let seen: Vec<(usize, usize)> = all.iter().enumerate().map(|(k, t)| (t.spec.task_id, k)).collect();
         closed_loop(ctx, eval, &tmpdir, &seen, "report", eval.report_episodes, false)?;
     }
     write_atomic(&tmpdir.join("state.json"), &serde_json::to_string_pretty(&ts)?)?;
@@ -1014,16 +1049,12 @@ fn write_results(ctx: &Ctx, all: &[TaskData], manifest: &Manifest) -> anyhow::Re
     let cfg = ctx.cfg;
     let mut states: Vec<TaskState> = Vec::new();
     let mut reports: Vec<Option<serde_json::Value>> = Vec::new();
-    let mut selections: Vec<Option<serde_json::Value>> = Vec::new();
     for k in 0..all.len() {
         let dir = task_dir(ctx.run, k);
         let Ok(text) = std::fs::read_to_string(dir.join("state.json")) else { continue };
         states.push(serde_json::from_str(&text)?);
         reports.push(
             std::fs::read_to_string(dir.join("eval-report.json")).ok().and_then(|t| serde_json::from_str(&t).ok()),
-        );
-        selections.push(
-            std::fs::read_to_string(dir.join("eval-selection.json")).ok().and_then(|t| serde_json::from_str(&t).ok()),
         );
     }
     let rate = |v: &serde_json::Value| -> Vec<f64> {
@@ -1044,7 +1075,7 @@ fn write_results(ctx: &Ctx, all: &[TaskData], manifest: &Manifest) -> anyhow::Re
         "wall_s": states.iter().map(|s| (format!("task-{:02}", s.slot), s.wall_s)).collect::<HashMap<_, _>>(),
         "losses": states.iter().map(|s| s.losses.clone()).collect::<Vec<_>>(),
     });
-    if cfg.method != Method::Multitask {
+    {
         let chosen: Vec<usize> =
             states.iter().map(|s| s.evaluated_epochs.iter().position(|&e| e == s.chosen_epoch).unwrap_or(0)).collect();
         let epochs = states.first().map(|s| s.evaluated_epochs.clone()).unwrap_or_default();
@@ -1058,7 +1089,6 @@ fn write_results(ctx: &Ctx, all: &[TaskData], manifest: &Manifest) -> anyhow::Re
             Selection::Last => {}
         }
         res["selection"] = sel;
-        let _ = selections;
     }
     if !matrix.is_empty() && (cfg.method == Method::Multitask || matrix.len() == n_done) {
         res["matrix"] = matrix.into();
