@@ -178,14 +178,7 @@ impl ExpertLibrary {
     /// product), unit Frobenius norm, drawn from `seed`; B = 0, b = 0.
     pub fn add_expert(&mut self, seed: u64) -> Result<()> {
         let (d_in, r, d_out) = (self.cfg.d_in, self.cfg.rank, self.cfg.d_out);
-        if let Some(e) = self.newest.take() {
-            let freeze = |v: &Var| -> Result<Tensor> { Ok(v.as_tensor().copy()?.detach()) };
-            let bias = match &e.bias {
-                Some(b) => Some(freeze(b)?),
-                None => None,
-            };
-            self.frozen.push(Expert { a: freeze(&e.a)?, b: freeze(&e.b)?, bias });
-        }
+        self.freeze_newest()?;
         let n = d_in * r;
         // Orthonormal basis of the existing A's (modified Gram–Schmidt, f64).
         let mut basis: Vec<Vec<f64>> = Vec::new();
