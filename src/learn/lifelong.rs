@@ -277,22 +277,18 @@ fn coefficients(
     router: Option<&Router>,
     batch: &Batch,
     d: usize,
-    dropout: Option<(&mut SplitMix64, f64)>,
+    dropout: Option<&mut SplitMix64>,
 ) -> anyhow::Result<(Option<Tensor>, Option<Tensor>)> {
     let b = batch.slots.len();
     let dev = batch.mask.device();
     match method {
         Method::Dmpel => {
             let router = router.context("DMPEL needs a router")?;
+            // the clean coefficients are what replay stores; training sees them after dropout
             let clean = router.forward(&batch.router_input, None)?; // (B, M·D), top-k
             let train = match dropout {
-                Some((rng, p)) if p > 0.0 => {
-                    let keep: Vec<f32> = (0..clean.elem_count())
-                        .map(|_| if rng.uniform() < p { 0.0 } else { (1.0 / (1.0 - p)) as f32 })
-                        .collect();
-                    (&clean * Tensor::from_vec(keep, clean.shape(), dev)?)?
-                }
-                _ => clean.clone(),
+                Some(rng) => rng.dropout(&clean, router.config().dropout)?,
+                None => clean.clone(),
             };
             Ok((Some(train), Some(clean)))
         }
@@ -685,8 +681,7 @@ fn learn_task(
                 }
             }
             let b = cache_batch(&refs, &picks, &slots, &st.policy.cfg, dev)?;
-            let (c, clean) =
-                coefficients(method, st.router.as_ref(), &b, d, Some((&mut drop_rng, cfg.router_dropout)))?;
+            let (c, clean) = coefficients(method, st.router.as_ref(), &b, d, Some(&mut drop_rng))?;
             let out = st.policy.forward(&b.inputs, c.as_ref(), Some(&mut drop_rng))?;
             let mut loss = out.nll(&b.actions, &b.mask)?;
             sum += loss.to_scalar::<f32>()? as f64;

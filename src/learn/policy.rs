@@ -216,21 +216,8 @@ pub struct GmmOut {
 }
 
 impl GmmOut {
-    /// Masked mean NLL of the actions (B, T, A) over valid steps (mask (B, T)).
-    pub fn nll(&self, actions: &Tensor, mask: &Tensor) -> Result<Tensor> {
-        let (b, t, k, a) = self.means.dims4()?;
-        let per = gmm_nll(
-            &self.means.reshape((b * t, k, a))?,
-            &self.scales.reshape((b * t, k, a))?,
-            &self.logits.reshape((b * t, k))?,
-            &actions.reshape((b * t, a))?,
-        )?; // (B·T)
-        let m = mask.reshape(b * t)?;
-        Ok(((per * &m)?.sum_all()? / m.sum_all()?.to_scalar::<f32>()?.max(1.0) as f64)?)
-    }
-
-    /// Per-sample NLL summed over valid steps and the number of valid steps: for held-out evaluation.
-    pub fn nll_sum(&self, actions: &Tensor, mask: &Tensor) -> Result<(f64, f64)> {
+    /// NLL of every step's action (B, T, A) → (B·T), and the mask (B, T) flattened alike.
+    fn step_nll(&self, actions: &Tensor, mask: &Tensor) -> Result<(Tensor, Tensor)> {
         let (b, t, k, a) = self.means.dims4()?;
         let per = gmm_nll(
             &self.means.reshape((b * t, k, a))?,
@@ -238,7 +225,18 @@ impl GmmOut {
             &self.logits.reshape((b * t, k))?,
             &actions.reshape((b * t, a))?,
         )?;
-        let m = mask.reshape(b * t)?;
+        Ok((per, mask.reshape(b * t)?))
+    }
+
+    /// Masked mean NLL of the actions (B, T, A) over valid steps (mask (B, T)).
+    pub fn nll(&self, actions: &Tensor, mask: &Tensor) -> Result<Tensor> {
+        let (per, m) = self.step_nll(actions, mask)?;
+        Ok(((per * &m)?.sum_all()? / m.sum_all()?.to_scalar::<f32>()?.max(1.0) as f64)?)
+    }
+
+    /// NLL summed over valid steps and the number of valid steps: for held-out evaluation.
+    pub fn nll_sum(&self, actions: &Tensor, mask: &Tensor) -> Result<(f64, f64)> {
+        let (per, m) = self.step_nll(actions, mask)?;
         Ok(((per * &m)?.sum_all()?.to_scalar::<f32>()? as f64, m.sum_all()?.to_scalar::<f32>()? as f64))
     }
 
@@ -538,12 +536,8 @@ impl Policy {
 
 fn drop(x: &Tensor, p: f64, rng: Option<&mut SplitMix64>) -> Result<Tensor> {
     match rng {
-        Some(rng) if p > 0.0 => {
-            let keep: Vec<f32> =
-                (0..x.elem_count()).map(|_| if rng.uniform() < p { 0.0 } else { (1.0 / (1.0 - p)) as f32 }).collect();
-            Ok((x * Tensor::from_vec(keep, x.shape(), x.device())?)?)
-        }
-        _ => Ok(x.clone()),
+        Some(rng) => rng.dropout(x, p),
+        None => Ok(x.clone()),
     }
 }
 

@@ -36,6 +36,18 @@ impl SplitMix64 {
         (-2.0 * u1.ln()).sqrt() * (std::f64::consts::TAU * u2).cos()
     }
 
+    /// Inverted dropout: each value zeroed with probability `p`, the kept ones scaled by
+    /// 1/(1−p), as `torch.nn.Dropout` in training. `p` = 0 returns `x`.
+    pub fn dropout(&mut self, x: &Tensor, p: f64) -> Result<Tensor> {
+        if p <= 0.0 {
+            return Ok(x.clone());
+        }
+        let keep: Vec<f32> =
+            (0..x.elem_count()).map(|_| if self.uniform() < p { 0.0 } else { (1.0 / (1.0 - p)) as f32 }).collect();
+        let mask = Tensor::from_vec(keep, x.shape(), x.device())?.to_dtype(x.dtype())?;
+        Ok((x * mask)?)
+    }
+
     /// A tensor of standard normal values.
     pub fn normal_tensor<S: Into<Shape>>(&mut self, shape: S, dtype: DType, device: &Device) -> Result<Tensor> {
         let shape = shape.into();

@@ -138,17 +138,11 @@ impl Router {
     /// `dropout` holds a generator (training).
     pub fn forward(&self, r: &Tensor, dropout: Option<&mut SplitMix64>) -> Result<Tensor> {
         let s = self.scores(r)?;
-        let mut c = top_k_sizes(&s, &self.cfg.group_sizes(), self.cfg.top_k)?;
-        if let Some(rng) = dropout {
-            let p = self.cfg.dropout;
-            if p > 0.0 {
-                let n = c.elem_count();
-                let keep: Vec<f64> = (0..n).map(|_| if rng.uniform() < p { 0.0 } else { 1.0 / (1.0 - p) }).collect();
-                let mask = Tensor::from_vec(keep, c.shape(), c.device())?.to_dtype(c.dtype())?;
-                c = (c * mask)?;
-            }
+        let c = top_k_sizes(&s, &self.cfg.group_sizes(), self.cfg.top_k)?;
+        match dropout {
+            Some(rng) => rng.dropout(&c, self.cfg.dropout),
+            None => Ok(c),
         }
-        Ok(c)
     }
 
     /// The release's rebuilt router: last-layer weights 0 and bias logit(1/(2k)), so that
