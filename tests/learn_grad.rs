@@ -470,6 +470,23 @@ fn film_gradient() {
 }
 
 #[test]
+fn fresh_policy_film_starts_near_identity() {
+    // gamma ≈ 0 at initialisation would multiply every token by ~0 (and their gradient)
+    let cams = vec!["obs/agentview_rgb".to_string(), "obs/eye_in_hand_rgb".to_string()];
+    let cfg = dmpel::learn::policy::PolicyConfig::cpu(cams);
+    let (vm, policy) = dmpel::learn::checkpoint::build(&cfg, &Device::Cpu).unwrap();
+    dmpel::learn::policy::init_vars(&vm, 0).unwrap();
+    let text = Tensor::randn(0f32, 1.0, (2, cfg.text_dim), &Device::Cpu).unwrap();
+    let x = Tensor::randn(0f32, 1.0, (2, 3, cfg.embed), &Device::Cpu).unwrap();
+    let c = Tensor::zeros((2, 1), DType::F32, &Device::Cpu).unwrap();
+    let y = policy.film.forward(&text, &x, &c).unwrap();
+    let rel = ((&y - &x).unwrap().sqr().unwrap().sum_all().unwrap().to_scalar::<f32>().unwrap()
+        / x.sqr().unwrap().sum_all().unwrap().to_scalar::<f32>().unwrap())
+    .sqrt();
+    assert!(rel < 0.1, "FiLM at initialisation moves the tokens by {rel} of their norm");
+}
+
+#[test]
 fn gmm_nll_gradient_and_value() {
     let mut rng = SplitMix64::new(12);
     let (b, k, a) = (3, 4, 2);

@@ -546,9 +546,15 @@ pub fn camera_name(key: &str) -> String {
     key.rsplit('/').next().unwrap_or(key).replace('.', "_")
 }
 
+/// FiLM's output layer bias, (2·embed): gamma then beta.
+pub const FILM_OUT_BIAS: &str = "fusion.l2.bias";
+
 /// Seeded initialisation of every `Var` in `vm` (sorted by name, so it does not depend
 /// on construction order or candle's RNG): biases 0, norm scales 1, everything else
-/// normal with std 0.02 (CLIP's and GPT's initialisation).
+/// normal with std 0.02 (CLIP's and GPT's initialisation). One exception: the gamma half
+/// of FiLM's output bias ([`FILM_OUT_BIAS`]) starts at 1, so x' = gamma·x + beta starts
+/// near the identity; with gamma ≈ 0 every token would start multiplied by ~0 and the
+/// gradient reaching the tokens (and the encoders behind them) would start at ~0.
 pub fn init_vars(vm: &VarMap, seed: u64) -> Result<()> {
     let data = vm.data().lock().map_err(|_| shape_err("init", "var map lock poisoned"))?;
     let mut names: Vec<&String> = data.keys().collect();
@@ -558,7 +564,11 @@ pub fn init_vars(vm: &VarMap, seed: u64) -> Result<()> {
         let v = &data[name];
         let shape = v.shape().clone();
         let is_norm = name.contains("ln") || name.contains("norm") || name.contains("layrnorm");
-        let t = if name.ends_with(".bias") {
+        let t = if name == FILM_OUT_BIAS {
+            let n = shape.elem_count();
+            let gamma_beta: Vec<f32> = (0..n).map(|i| if i < n / 2 { 1.0 } else { 0.0 }).collect();
+            Tensor::from_vec(gamma_beta, shape, v.device())?.to_dtype(v.dtype())?
+        } else if name.ends_with(".bias") {
             Tensor::zeros(shape, v.dtype(), v.device())?
         } else if is_norm && name.ends_with(".weight") {
             Tensor::ones(shape, v.dtype(), v.device())?

@@ -315,3 +315,51 @@ def test_lifelong_run_evaluates_through_the_harness(generated, tiny_checkpoint, 
     assert all(len(c) == 6 and all(np.isfinite(c)) for c in coeffs["steps"])
     results = json.loads((run / "results.json").read_text())
     assert results["selection"]["source"] == "closed-loop"
+
+
+@needs_runtime
+def test_openloop_against_the_module(generated, tiny_checkpoint, tmp_path):
+    """`openloop` feeds a demo's recorded observations to the policy; its per-dimension MSE matches the
+    actions dmpel_py gives for the same observations, and r2 / spread follow from them."""
+    import h5py
+    import dmpel_py
+
+    _, demo_file, _ = generated
+    out = tmp_path / "openloop.json"
+    r = run_tool("openloop", "--policy", tiny_checkpoint, "--demos", demo_file, "--episodes", 1, "--out", out)
+    assert r.returncode == 0, r.stderr
+    assert "gripper" in r.stdout
+    rep = json.loads(out.read_text())
+    assert rep["format"] == "dmpel.openloop" and rep["episodes"] == 1 and rep["instruction"] == INSTRUCTION
+    with h5py.File(demo_file, "r") as f:
+        g = f["data/demo_0"]
+        acts = g["actions"][:].astype(np.float32).astype(np.float64)  # the tool's precision
+        obs = {k: g[f"obs/{k}"][:] for k in ("agentview_rgb", "eye_in_hand_rgb", "joint_states", "gripper_states")}
+    p = dmpel_py.Policy(str(tiny_checkpoint))
+    p.reset(INSTRUCTION, 0)
+    pred = np.stack([p.act(obs["agentview_rgb"][t], obs["eye_in_hand_rgb"][t], obs["joint_states"][t].astype(np.float32),
+                           obs["gripper_states"][t].astype(np.float32)) for t in range(len(acts))]).astype(np.float64)
+    assert rep["steps"] == len(acts)
+    np.testing.assert_allclose(rep["mse"], ((pred - acts) ** 2).mean(0), rtol=1e-6, atol=1e-9)
+    np.testing.assert_allclose(rep["var"], acts.var(0), rtol=1e-9)
+    for m, v, q, s, sd in zip(rep["mse"], rep["var"], rep["r2"], rep["spread"], pred.std(0)):
+        if v > 1e-12:
+            assert abs(q - (1 - m / v)) < 1e-9 and abs(s - sd / np.sqrt(v)) < 1e-9
+
+
+@needs_runtime
+def test_openloop_errors(generated, tiny_checkpoint, tmp_path):
+    import h5py
+    import shutil
+
+    _, demo_file, _ = generated
+    broken = tmp_path / "broken.hdf5"
+    shutil.copy(demo_file, broken)
+    with h5py.File(broken, "a") as f:
+        del f["data/demo_0/obs/joint_states"]
+    out = tmp_path / "openloop.json"
+    r = run_tool("openloop", "--policy", tiny_checkpoint, "--demos", broken, "--out", out)
+    _one_error_line(r, "data/demo_0/obs/joint_states")
+    assert str(broken) in r.stderr and not out.exists()
+    r = run_tool("openloop", "--policy", tmp_path / "nope", "--demos", demo_file)
+    _one_error_line(r, "nope")

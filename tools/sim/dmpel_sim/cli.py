@@ -1,7 +1,8 @@
 """Command line: `tools/dmpel-sim <command> ...` (argparse subcommands).
 
 Commands: setup, list, generate, expert-eval, eval (closed-loop evaluation of
-a learned policy; the contract is in pipelines/RUNS.md).
+a learned policy; the contract is in pipelines/RUNS.md), openloop (a policy's
+actions on recorded demos, no simulator).
 """
 
 import argparse
@@ -80,6 +81,16 @@ def build_parser():
                    help="store the router coefficients of the first episode of the first task")
     p.add_argument("--out", required=True, help="the dmpel.eval JSON file to write")
     p.set_defaults(func=cmd_eval)
+
+    p = sub.add_parser("openloop", help="a policy checkpoint's actions on recorded demos vs. the demos' (no simulator)")
+    p.add_argument("--policy", required=True, metavar="CHECKPOINT_DIR", help="checkpoint folder, run by dmpel_py")
+    p.add_argument("--demos", required=True, metavar="FILE", help="a LIBERO-format demo file (HDF5)")
+    p.add_argument("--episodes", type=int, default=None, help="the first N demos of the file (default: all)")
+    p.add_argument("--slot", type=int, default=0, help="lifelong slot of the demos' task (default 0)")
+    p.add_argument("--t-syn", type=int, default=1, help="router synchronisation interval in steps (default 1)")
+    p.add_argument("--top-k", type=int, default=None, help="keep the K largest router coefficients per sub-module")
+    p.add_argument("--out", default=None, help="also write the dmpel.openloop JSON report here")
+    p.set_defaults(func=cmd_openloop)
     return ap
 
 
@@ -199,6 +210,26 @@ def cmd_eval(args):
                    record_coefficients=args.record_coefficients)
     print(json.dumps({"out": args.out, "success_rate": [t["success_rate"] for t in rep["tasks"]],
                       "wall_s": rep["wall_s"]}))
+    return 0
+
+
+def cmd_openloop(args):
+    from .openloop import format_table, openloop
+
+    if args.episodes is not None and args.episodes < 1:
+        raise SimError(f"--episodes must be at least 1 (got {args.episodes})")
+    if args.t_syn < 1:
+        raise SimError(f"--t-syn must be at least 1 (got {args.t_syn})")
+    if not os.path.isfile(args.demos):
+        raise SimError(f"{args.demos}: no such demo file")
+    rep = openloop(os.path.abspath(args.policy), args.demos, episodes=args.episodes, slot=args.slot,
+                   t_syn=args.t_syn, top_k=args.top_k)
+    if args.out:
+        tmp = args.out + ".tmp"
+        with open(tmp, "w", encoding="utf-8") as fh:
+            json.dump(rep, fh, indent=2)
+        os.replace(tmp, args.out)
+    print(format_table(rep))
     return 0
 
 

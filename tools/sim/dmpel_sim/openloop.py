@@ -1,0 +1,115 @@
+"""Open-loop check of a policy checkpoint on recorded demonstrations (no simulator).
+
+Each demo's recorded observations (both cameras, joint and gripper states) are fed to
+the policy one step at a time, exactly as `eval` feeds the simulator's (the dmpel_py
+module: frozen encoders on the raw frames, T-step context, router, likeliest GMM mode),
+and its actions are compared with the demo's:
+
+  mse[d]   mean squared error of action dimension d
+  r2[d]    1 - mse[d] / var[d], var = the demos' own variance of that dimension
+           (0: no better than always answering the demos' mean action)
+  spread[d] std of the predicted actions over all steps / std of the demo actions
+           (near 0: the policy answers the same action whatever it sees)
+
+A policy that reaches a low training NLL but has r2 ≈ 0 and spread ≈ 0 has learned an
+action distribution that ignores its inputs; closed-loop success will be 0 then.
+"""
+
+import json
+import os
+
+import numpy as np
+
+from .errors import SimError
+
+CAMERAS = ("agentview_rgb", "eye_in_hand_rgb")
+STATES = ("joint_states", "gripper_states")
+DIMS = ("x", "y", "z", "roll", "pitch", "yaw", "gripper")
+
+
+def _read_demos(path, episodes):
+    import h5py
+
+    try:
+        f = h5py.File(path, "r")
+    except OSError as e:
+        raise SimError(f"{path}: not an HDF5 file ({e})")
+    with f:
+        if "data" not in f:
+            raise SimError(f"{path}: no `data` group (not a LIBERO demo file)")
+        data = f["data"]
+        try:
+            instruction = json.loads(data.attrs["problem_info"])["language_instruction"]
+        except (KeyError, ValueError) as e:
+            raise SimError(f"{path}: `data` attribute `problem_info` has no language_instruction ({e})")
+        names = sorted(data.keys(), key=lambda k: int(k.split("_")[-1]) if k.split("_")[-1].isdigit() else k)
+        if not names:
+            raise SimError(f"{path}: `data` holds no demo")
+        demos = []
+        for name in names[:episodes]:
+            g = data[name]
+            for key in ("actions",) + tuple(f"obs/{k}" for k in CAMERAS + STATES):
+                if key not in g:
+                    raise SimError(f"{path}: `data/{name}/{key}` is missing")
+            demos.append({
+                "name": name,
+                "actions": g["actions"][:].astype(np.float32),
+                **{k: g[f"obs/{k}"][:] for k in CAMERAS + STATES},
+            })
+    return instruction, demos
+
+
+def openloop(policy_dir, demo_file, episodes=None, slot=0, t_syn=1, top_k=None):
+    """The open-loop report (a dict, format `dmpel.openloop`)."""
+    import dmpel_py
+
+    if not os.path.isdir(policy_dir):
+        raise SimError(f"{policy_dir}: no such checkpoint folder")
+    instruction, demos = _read_demos(demo_file, episodes)
+    try:
+        policy = dmpel_py.Policy(policy_dir, t_syn, top_k)
+    except RuntimeError as e:
+        raise SimError(f"{policy_dir}: {e}")
+    pred, true = [], []
+    for d in demos:
+        policy.reset(instruction, int(slot))
+        a = d["actions"]
+        for t in range(len(a)):
+            pred.append(policy.act(
+                np.ascontiguousarray(d["agentview_rgb"][t], dtype=np.uint8),
+                np.ascontiguousarray(d["eye_in_hand_rgb"][t], dtype=np.uint8),
+                np.asarray(d["joint_states"][t], dtype=np.float32),
+                np.asarray(d["gripper_states"][t], dtype=np.float32),
+            ))
+        true.append(a)
+    pred = np.stack(pred).astype(np.float64)
+    true = np.concatenate(true).astype(np.float64)
+    if pred.shape != true.shape:
+        raise SimError(f"{demo_file}: actions have {true.shape[1]} dimensions, the policy answers {pred.shape[1]}")
+    mse = ((pred - true) ** 2).mean(axis=0)
+    var = true.var(axis=0)
+    tiny = 1e-12
+    r2 = np.where(var > tiny, 1.0 - mse / np.maximum(var, tiny), 0.0)
+    spread = np.where(var > tiny, pred.std(axis=0) / np.sqrt(np.maximum(var, tiny)), 0.0)
+    names = DIMS if true.shape[1] == len(DIMS) else tuple(str(i) for i in range(true.shape[1]))
+    return {
+        "format": "dmpel.openloop",
+        "policy": policy_dir,
+        "demos": demo_file,
+        "instruction": instruction,
+        "episodes": len(demos),
+        "steps": int(true.shape[0]),
+        "dims": list(names),
+        "mse": mse.tolist(),
+        "var": var.tolist(),
+        "r2": r2.tolist(),
+        "spread": spread.tolist(),
+    }
+
+
+def format_table(rep):
+    lines = [f"{rep['policy']} on {rep['episodes']} demos ({rep['steps']} steps) of {rep['demos']}",
+             f"{'dim':>8} {'mse':>9} {'var':>9} {'r2':>7} {'spread':>7}"]
+    for i, d in enumerate(rep["dims"]):
+        lines.append(f"{d:>8} {rep['mse'][i]:9.4f} {rep['var'][i]:9.4f} {rep['r2'][i]:7.3f} {rep['spread'][i]:7.3f}")
+    return "\n".join(lines)
