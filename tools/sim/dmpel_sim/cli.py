@@ -225,10 +225,9 @@ def cmd_openloop(args):
     rep = openloop(os.path.abspath(args.policy), args.demos, episodes=args.episodes, slot=args.slot,
                    t_syn=args.t_syn, top_k=args.top_k)
     if args.out:
-        tmp = args.out + ".tmp"
-        with open(tmp, "w", encoding="utf-8") as fh:
-            json.dump(rep, fh, indent=2)
-        os.replace(tmp, args.out)
+        from .hdf5io import write_json_atomic
+
+        write_json_atomic(args.out, rep)
     print(format_table(rep))
     return 0
 

@@ -27,14 +27,21 @@ STATES = ("joint_states", "gripper_states")
 DIMS = ("x", "y", "z", "roll", "pitch", "yaw", "gripper")
 
 
-def _read_demos(path, episodes):
+def _demo_order(name):
+    """demo_2 before demo_10; other names after, alphabetically."""
+    tail = name.rsplit("_", 1)[-1]
+    return (0, int(tail), "") if tail.isdigit() else (1, 0, name)
+
+
+def _open_demos(path, episodes):
+    """The open file, its instruction and the demos to replay, every needed key checked."""
     import h5py
 
     try:
         f = h5py.File(path, "r")
     except OSError as e:
         raise SimError(f"{path}: not an HDF5 file ({e})")
-    with f:
+    try:
         if "data" not in f:
             raise SimError(f"{path}: no `data` group (not a LIBERO demo file)")
         data = f["data"]
@@ -42,21 +49,17 @@ def _read_demos(path, episodes):
             instruction = json.loads(data.attrs["problem_info"])["language_instruction"]
         except (KeyError, ValueError) as e:
             raise SimError(f"{path}: `data` attribute `problem_info` has no language_instruction ({e})")
-        names = sorted(data.keys(), key=lambda k: int(k.split("_")[-1]) if k.split("_")[-1].isdigit() else k)
+        names = sorted(data.keys(), key=_demo_order)[:episodes]
         if not names:
             raise SimError(f"{path}: `data` holds no demo")
-        demos = []
-        for name in names[:episodes]:
-            g = data[name]
+        for name in names:
             for key in ("actions",) + tuple(f"obs/{k}" for k in CAMERAS + STATES):
-                if key not in g:
+                if key not in data[name]:
                     raise SimError(f"{path}: `data/{name}/{key}` is missing")
-            demos.append({
-                "name": name,
-                "actions": g["actions"][:].astype(np.float32),
-                **{k: g[f"obs/{k}"][:] for k in CAMERAS + STATES},
-            })
-    return instruction, demos
+    except BaseException:
+        f.close()
+        raise
+    return f, instruction, names
 
 
 def openloop(policy_dir, demo_file, episodes=None, slot=0, t_syn=1, top_k=None):
@@ -65,23 +68,26 @@ def openloop(policy_dir, demo_file, episodes=None, slot=0, t_syn=1, top_k=None):
 
     if not os.path.isdir(policy_dir):
         raise SimError(f"{policy_dir}: no such checkpoint folder")
-    instruction, demos = _read_demos(demo_file, episodes)
-    try:
-        policy = dmpel_py.Policy(policy_dir, t_syn, top_k)
-    except RuntimeError as e:
-        raise SimError(f"{policy_dir}: {e}")
-    pred, true = [], []
-    for d in demos:
-        policy.reset(instruction, int(slot))
-        a = d["actions"]
-        for t in range(len(a)):
-            pred.append(policy.act(
-                np.ascontiguousarray(d["agentview_rgb"][t], dtype=np.uint8),
-                np.ascontiguousarray(d["eye_in_hand_rgb"][t], dtype=np.uint8),
-                np.asarray(d["joint_states"][t], dtype=np.float32),
-                np.asarray(d["gripper_states"][t], dtype=np.float32),
-            ))
-        true.append(a)
+    f, instruction, names = _open_demos(demo_file, episodes)
+    with f:
+        try:
+            policy = dmpel_py.Policy(policy_dir, t_syn, top_k)
+        except RuntimeError as e:
+            raise SimError(f"{policy_dir}: {e}")
+        pred, true = [], []
+        for name in names:  # one demo's frames in memory at a time
+            g = f["data"][name]
+            obs = {k: g[f"obs/{k}"][:] for k in CAMERAS + STATES}
+            a = g["actions"][:].astype(np.float32)
+            policy.reset(instruction, int(slot))
+            for t in range(len(a)):
+                pred.append(policy.act(
+                    np.ascontiguousarray(obs["agentview_rgb"][t], dtype=np.uint8),
+                    np.ascontiguousarray(obs["eye_in_hand_rgb"][t], dtype=np.uint8),
+                    np.asarray(obs["joint_states"][t], dtype=np.float32),
+                    np.asarray(obs["gripper_states"][t], dtype=np.float32),
+                ))
+            true.append(a)
     pred = np.stack(pred).astype(np.float64)
     true = np.concatenate(true).astype(np.float64)
     if pred.shape != true.shape:
@@ -91,15 +97,15 @@ def openloop(policy_dir, demo_file, episodes=None, slot=0, t_syn=1, top_k=None):
     tiny = 1e-12
     r2 = np.where(var > tiny, 1.0 - mse / np.maximum(var, tiny), 0.0)
     spread = np.where(var > tiny, pred.std(axis=0) / np.sqrt(np.maximum(var, tiny)), 0.0)
-    names = DIMS if true.shape[1] == len(DIMS) else tuple(str(i) for i in range(true.shape[1]))
+    dims = DIMS if true.shape[1] == len(DIMS) else tuple(str(i) for i in range(true.shape[1]))
     return {
         "format": "dmpel.openloop",
         "policy": policy_dir,
         "demos": demo_file,
         "instruction": instruction,
-        "episodes": len(demos),
+        "episodes": len(names),
         "steps": int(true.shape[0]),
-        "dims": list(names),
+        "dims": list(dims),
         "mse": mse.tolist(),
         "var": var.tolist(),
         "r2": r2.tolist(),
