@@ -18,6 +18,7 @@ DEMO_KEYS = {"actions", "states", "robot_states", "rewards", "dones", "obs"}
 OBS_KEYS = {
     "agentview_rgb", "eye_in_hand_rgb", "gripper_states", "joint_states",
     "ee_states", "ee_pos", "ee_ori",
+    "object_poses",  # ours: the objects' poses (LIBERO's layout plus this one key)
 }
 
 
@@ -51,7 +52,12 @@ def test_layout(generated, task_info):
         assert env_args["env_name"] == data.attrs["env_name"]
         assert env_args["problem_name"] == info["problem_name"]
         assert env_args["bddl_file"] == data.attrs["bddl_file_name"]
+        assert env_args["render_meshes"] == "simplified"
+        assert env_args["render_mesh_settings"]["max_faces"] > 0
+        objects = env_args["object_poses"]["objects"]
+        assert "alphabet_soup_1" in objects and "basket_1" in objects
         kw = env_args["env_kwargs"]
+        assert "render_meshes" not in kw  # env_kwargs stays what LIBERO passes to the env
         assert kw["camera_names"] == ["robot0_eye_in_hand", "agentview"]
         assert kw["camera_heights"] == kw["camera_widths"] == 128
         assert kw["control_freq"] == 20
@@ -80,6 +86,7 @@ def test_layout(generated, task_info):
                 "obs/ee_states": ((T, 6), np.float64),
                 "obs/ee_pos": ((T, 3), np.float64),
                 "obs/ee_ori": ((T, 3), np.float64),
+                "obs/object_poses": ((T, 7 * len(objects)), np.float64),
             }
             for key, (shape, dtype) in expect.items():
                 assert d[key].shape == shape, key
@@ -98,6 +105,11 @@ def test_layout(generated, task_info):
             np.testing.assert_allclose(rs[:, 2:5], obs["ee_pos"])
             np.testing.assert_allclose(np.linalg.norm(rs[:, 5:9], axis=1), 1.0, atol=1e-6)
             np.testing.assert_array_equal(d.attrs["init_state"], states[0])
+            poses = obs["object_poses"].reshape(T, len(objects), 7)
+            np.testing.assert_allclose(np.linalg.norm(poses[:, :, 3:], axis=2), 1.0, atol=1e-6)
+            soup = poses[:, objects.index("alphabet_soup_1"), :3]
+            assert np.ptp(soup[:, 2]) > 0.05  # the target object is lifted
+            assert np.ptp(poses[:, objects.index("basket_1"), :3]) < 0.05  # the basket stays
             assert d.attrs["model_file"].lstrip().startswith("<mujoco")
             for cam in ("agentview_rgb", "eye_in_hand_rgb"):
                 img = obs[cam]

@@ -9,8 +9,10 @@ import argparse
 import json
 import os
 import sys
+import time
 
 from .errors import SimError
+from .render_meshes import DEFAULT_MAX_FACES, RenderMeshes
 
 
 class _Parser(argparse.ArgumentParser):
@@ -49,6 +51,7 @@ def build_parser():
     p.add_argument("-o", "--out", required=True, help="output directory")
     p.add_argument("--seed", type=int, default=0, help="seed (default 0)")
     p.add_argument("--max-attempts", type=int, default=None, help="attempts per task (default 2*demos+10)")
+    _add_render(p, "the demos' cameras draw")
     p.add_argument("--compress", type=int, default=None, metavar="LEVEL",
                    help="gzip level for datasets (default: none, like LIBERO)")
     p.set_defaults(func=cmd_generate)
@@ -56,6 +59,7 @@ def build_parser():
     p = sub.add_parser("expert-eval", help="expert success on LIBERO's 50 fixed initial states (upper bound)")
     _add_common(p)
     p.add_argument("--episodes", type=int, default=50, help="fixed initial states per task, 1-50 (default 50)")
+    _add_render(p, "the env is built with (the expert renders nothing; recorded in the report)")
     p.add_argument("-o", "--out", default=None, help="write the JSON report here")
     p.set_defaults(func=cmd_expert_eval)
 
@@ -79,8 +83,21 @@ def build_parser():
     p.add_argument("--video", default=None, metavar="DIR", help="agentview video of the first episode of each task")
     p.add_argument("--record-coefficients", action="store_true",
                    help="store the router coefficients of the first episode of the first task")
+    _add_render(p, "the policy's cameras draw")
     p.add_argument("--out", required=True, help="the dmpel.eval JSON file to write")
     p.set_defaults(func=cmd_eval)
+
+    p = sub.add_parser("bench-render", help="ms per step without cameras, with original and simplified meshes; "
+                                            "pixel difference of the simplified renders")
+    p.add_argument("--tasks", nargs="+", default=["libero_object:0"], metavar="SUITE:TASKS",
+                   help="e.g. libero_object:0 libero_spatial:0 libero_90:2,46 (default libero_object:0)")
+    p.add_argument("--max-faces", default=str(DEFAULT_MAX_FACES),
+                   help=f"face budgets per mesh to compare, comma-separated (default {DEFAULT_MAX_FACES})")
+    p.add_argument("--steps", type=int, default=60, help="expert steps replayed per variant and round (default 60)")
+    p.add_argument("--rounds", type=int, default=3, help="interleaved rounds; medians are reported (default 3)")
+    p.add_argument("--out", default=None, help="write the dmpel.bench_render JSON here")
+    p.add_argument("--image", default=None, help="write a side-by-side PNG of the first task's renders here")
+    p.set_defaults(func=cmd_bench_render)
 
     p = sub.add_parser("openloop", help="a policy checkpoint's actions on recorded demos vs. the demos' (no simulator)")
     p.add_argument("--policy", required=True, metavar="CHECKPOINT_DIR", help="checkpoint folder, run by dmpel_py")
@@ -89,9 +106,47 @@ def build_parser():
     p.add_argument("--slot", type=int, default=0, help="lifelong slot of the demos' task (default 0)")
     p.add_argument("--t-syn", type=int, default=1, help="router synchronisation interval in steps (default 1)")
     p.add_argument("--top-k", type=int, default=None, help="keep the K largest router coefficients per sub-module")
+    p.add_argument("--render-meshes", type=_render_kind, default=None, metavar="simplified|original",
+                   help="the render the demo file must record (error if it records the other; default: any)")
     p.add_argument("--out", default=None, help="also write the dmpel.openloop JSON report here")
     p.set_defaults(func=cmd_openloop)
     return ap
+
+
+def _render_kind(text):
+    try:
+        return RenderMeshes(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"unknown render-mesh kind '{text}' (choose simplified or original)")
+
+
+def _add_render(p, what):
+    p.add_argument("--render-meshes", type=_render_kind, default=RenderMeshes.SIMPLIFIED,
+                   metavar="simplified|original",
+                   help=f"visual meshes {what}: simplified (decimated copies, 4x cheaper; default) or original "
+                        "(LIBERO's; use it for policies trained on LIBERO's released datasets)")
+
+
+def cmd_bench_render(args):
+    from . import env as E
+    from .bench import bench_render
+
+    specs = []
+    for item in args.tasks:
+        if ":" not in item:
+            raise SimError(f"bad --tasks entry '{item}'", hint="use SUITE:TASKS, e.g. libero_object:0")
+        suite, spec = item.split(":", 1)
+        E.check_suite(suite)
+        specs.append((suite, spec))
+    try:
+        budgets = [int(x) for x in args.max_faces.split(",") if x.strip()]
+    except ValueError:
+        raise SimError(f"bad --max-faces '{args.max_faces}'", hint="a comma-separated list of face counts")
+    if not budgets or min(budgets) < 4:
+        raise SimError(f"bad --max-faces '{args.max_faces}' (each budget at least 4 faces)")
+    if args.steps < 1 or args.rounds < 1:
+        raise SimError("--steps and --rounds must be at least 1")
+    return bench_render(specs, budgets, steps=args.steps, rounds=args.rounds, out=args.out, image=args.image)
 
 
 def _check_workers(args):
@@ -103,6 +158,11 @@ def cmd_setup(args):
     from . import env as E
 
     E.suite_tasks("libero_object")
+    from . import render_meshes as RM
+
+    t0 = time.time()
+    store, n_meshes = RM.prebuild()
+    mesh_s = round(time.time() - t0, 1)
     import h5py
     import mujoco
     import numpy
@@ -124,6 +184,7 @@ def cmd_setup(args):
                 "LIBERO_CONFIG_PATH": os.environ.get("LIBERO_CONFIG_PATH"),
                 "MUJOCO_GL": os.environ.get("MUJOCO_GL"),
                 "dmpel_py": policy_module,
+                "render_meshes": {"dir": str(store.dir), "simplified": n_meshes, "seconds": mesh_s},
             }
         )
     )
@@ -171,7 +232,7 @@ def cmd_generate(args):
     if args.max_attempts is not None and args.max_attempts < 1:
         raise SimError(f"--max-attempts must be at least 1 (got {args.max_attempts})")
     generate(args.suite, args.tasks, args.demos, args.out, seed=args.seed, workers=args.workers,
-             max_attempts=args.max_attempts, compression=args.compress)
+             max_attempts=args.max_attempts, compression=args.compress, render_meshes=args.render_meshes)
     return 0
 
 
@@ -181,7 +242,8 @@ def cmd_expert_eval(args):
 
     E.check_suite(args.suite)
     _check_workers(args)
-    rep = expert_eval(args.suite, args.tasks, episodes=args.episodes, workers=args.workers, out=args.out)
+    rep = expert_eval(args.suite, args.tasks, episodes=args.episodes, workers=args.workers, out=args.out,
+                      render_meshes=args.render_meshes)
     print(json.dumps({"suite": rep["suite"], "episodes": rep["episodes"], "successes": rep["successes"],
                       "success_rate": rep["success_rate"]}))
     return 0
@@ -207,7 +269,7 @@ def cmd_eval(args):
         label = "factory:" + args.policy_factory
     rep = evaluate(args.suite, tasks, args.split, args.episodes, spec, label, args.out, slots=slots,
                    workers=args.workers, max_steps=args.max_steps, seed=args.seed, video_dir=args.video,
-                   record_coefficients=args.record_coefficients)
+                   record_coefficients=args.record_coefficients, render_meshes=args.render_meshes)
     print(json.dumps({"out": args.out, "success_rate": [t["success_rate"] for t in rep["tasks"]],
                       "wall_s": rep["wall_s"]}))
     return 0
@@ -223,7 +285,7 @@ def cmd_openloop(args):
     if not os.path.isfile(args.demos):
         raise SimError(f"{args.demos}: no such demo file")
     rep = openloop(os.path.abspath(args.policy), args.demos, episodes=args.episodes, slot=args.slot,
-                   t_syn=args.t_syn, top_k=args.top_k)
+                   t_syn=args.t_syn, top_k=args.top_k, render_meshes=args.render_meshes)
     if args.out:
         from .hdf5io import write_json_atomic
 

@@ -7,6 +7,7 @@ import os
 from pathlib import Path
 
 from .errors import SimError
+from .render_meshes import RenderMeshes, compiling_with
 
 SUITES = ("libero_object", "libero_spatial", "libero_goal", "libero_90", "libero_10")
 CAMERA_NAMES = ["robot0_eye_in_hand", "agentview"]
@@ -48,7 +49,32 @@ def _libero():
             f"cannot import libero: {exc}",
             hint="run `tools/dmpel-sim setup` to (re)create the simulator environment",
         )
+    _fix_render_context()
     return benchmark, get_libero_path
+
+
+def _fix_render_context():
+    """robosuite 1.4 renders into whichever EGL context is current: the one created
+    last. With two envs in one process (eval keeps one per task), every env but the
+    newest then draws with another model's GL buffers and textures. Make each render
+    context current before it draws (and reads its pixels)."""
+    from robosuite.utils.binding_utils import MjRenderContext
+
+    if getattr(MjRenderContext, "_dmpel_current_fix", False):
+        return
+    render, read_pixels = MjRenderContext.render, MjRenderContext.read_pixels
+
+    def render_current(self, *a, **kw):
+        self.gl_ctx.make_current()
+        return render(self, *a, **kw)
+
+    def read_current(self, *a, **kw):
+        self.gl_ctx.make_current()
+        return read_pixels(self, *a, **kw)
+
+    MjRenderContext.render = render_current
+    MjRenderContext.read_pixels = read_current
+    MjRenderContext._dmpel_current_fix = True
 
 
 class TaskInfo:
@@ -155,15 +181,23 @@ def problem_info(task):
     return BDDLUtils.get_problem_info(task.bddl_path)
 
 
-def make_env(task, cameras=True):
-    """Build the robosuite env for a task; returns (env, env_kwargs, problem_info)."""
+def make_env(task, cameras=True, render_meshes=RenderMeshes.SIMPLIFIED):
+    """Build the robosuite env for a task; returns (env, env_kwargs, problem_info).
+
+    `render_meshes` chooses what the cameras draw (render_meshes.py); the physics is
+    LIBERO's either way. Without cameras nothing is drawn and the original model is
+    built."""
     _libero()
     with _quiet():
         from libero.libero.envs import TASK_MAPPING
     info = problem_info(task)
     kwargs = env_kwargs_for(task, cameras=cameras)
-    with _quiet():
-        env = TASK_MAPPING[info["problem_name"]](**kwargs)
+    kind = RenderMeshes(render_meshes) if cameras else RenderMeshes.ORIGINAL
+    with compiling_with(kind) as swapped:
+        with _quiet():
+            env = TASK_MAPPING[info["problem_name"]](**kwargs)
+    env.dmpel_render_meshes = kind
+    env.dmpel_swapped_meshes = dict(swapped or {})
     # The model never changes between episodes of a task: a soft reset samples
     # new placements from the same initializers without rebuilding the XML.
     env.hard_reset = False

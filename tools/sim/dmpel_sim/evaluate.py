@@ -37,6 +37,7 @@ import numpy as np
 from . import env as E
 from .errors import SimError
 from .expert import SETTLE_STEPS
+from .render_meshes import RenderMeshes, render_record
 
 STEP_LIMITS = {
     "libero_object": 280,
@@ -200,7 +201,7 @@ def run_episode(job):
     from .generate import _task_env
     from .rollout import episode_seed
 
-    env, task, _ = _task_env(job["suite"], job["task"])
+    env, task, _ = _task_env(job["suite"], job["task"], job.get("render_meshes", "simplified"))
     policy = _policy(job["policy"])
     instruction, states = _task_data(task)
     want_images = bool(policy.cameras or job["video"])
@@ -366,7 +367,8 @@ def parse_id_list(spec, what):
 
 
 def evaluate(suite, task_ids, split, episodes, policy_spec, policy_label, out, slots=None, workers=2,
-             max_steps=None, seed=0, video_dir=None, record_coefficients=False):
+             max_steps=None, seed=0, video_dir=None, record_coefficients=False,
+             render_meshes=RenderMeshes.SIMPLIFIED):
     """Run the evaluation and write the `dmpel.eval` JSON to `out` (atomically); returns the report."""
     E.check_suite(suite)
     if split not in SPLITS:
@@ -411,7 +413,7 @@ def evaluate(suite, task_ids, split, episodes, policy_spec, policy_label, out, s
             if video_dir and i == 0:
                 video = os.path.join(video_dir, f"{suite}-task{tid:02d}-init{first + i:02d}")
             jobs.append({"suite": suite, "task": tid, "init_state": first + i, "slot": slot, "max_steps": limit,
-                         "seed": seed, "policy": policy_spec, "video": video,
+                         "seed": seed, "policy": policy_spec, "video": video, "render_meshes": str(render_meshes),
                          "record": bool(record_coefficients and k == 0 and i == 0)})
     if workers > 1:
         _POLICIES.clear()  # the workers load their own
@@ -425,7 +427,7 @@ def evaluate(suite, task_ids, split, episodes, policy_spec, policy_label, out, s
 
     report = {"format": "dmpel.eval", "policy": policy_label, "suite": suite, "split": split,
               "episodes_per_task": episodes, "max_steps": limit, "seed": seed, "workers": pool.workers,
-              "wall_s": round(wall, 2), "tasks": []}
+              "wall_s": round(wall, 2), **render_record(render_meshes), "tasks": []}
     for tid, slot in zip(task_ids, slots):
         rs = [r for r in results if r["task"] == tid]
         succ = [r["success"] for r in rs]

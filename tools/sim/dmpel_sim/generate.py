@@ -15,6 +15,7 @@ import numpy as np
 
 from . import env as E
 from .errors import SimError
+from .render_meshes import RenderMeshes, render_record
 
 _CACHE = {}
 
@@ -25,14 +26,14 @@ def _worker_init():
     E._libero()
 
 
-def _task_env(suite, index):
-    key = (suite, index)
+def _task_env(suite, index, render_meshes="simplified"):
+    key = (suite, index, str(render_meshes))
     if key not in _CACHE:
         for old in list(_CACHE.values()):
             E.close_env(old[0])
         _CACHE.clear()
         task = E.suite_tasks(suite)[index]
-        env, kwargs, info = E.make_env(task, cameras=True)
+        env, kwargs, info = E.make_env(task, cameras=True, render_meshes=RenderMeshes(str(render_meshes)))
         E.set_cameras(env, False)
         with open(task.bddl_path, "r", encoding="utf-8") as fh:
             text = fh.read()
@@ -44,7 +45,7 @@ def run_job(job):
     """One attempt. job = dict(suite, task, attempt, seed, mode, render)."""
     from . import rollout as R
 
-    env, task, text = _task_env(job["suite"], job["task"])
+    env, task, text = _task_env(job["suite"], job["task"], job.get("render_meshes", "simplified"))
     t0 = time.time()
     if job["mode"] == "fixed":
         init = E.fixed_init_states(task)[job["attempt"]]
@@ -144,7 +145,8 @@ def bddl_rel_name(task):
     return p[i + 1 :] if i >= 0 else p
 
 
-def generate(suite, task_spec, demos, out_dir, seed=0, workers=2, max_attempts=None, compression=None):
+def generate(suite, task_spec, demos, out_dir, seed=0, workers=2, max_attempts=None, compression=None,
+             render_meshes=RenderMeshes.SIMPLIFIED):
     from .hdf5io import DemoWriter, write_json_atomic
 
     if demos < 1:
@@ -153,7 +155,8 @@ def generate(suite, task_spec, demos, out_dir, seed=0, workers=2, max_attempts=N
     tasks = check_supported(tasks, task_spec)
     os.makedirs(out_dir, exist_ok=True)
     runner = Runner(workers)
-    report = {"suite": suite, "seed": seed, "demos_per_task": demos, "workers": runner.workers, "tasks": []}
+    report = {"suite": suite, "seed": seed, "demos_per_task": demos, "workers": runner.workers,
+              **render_record(render_meshes), "tasks": []}
     ok_all = True
     t_all = time.time()
     try:
@@ -168,7 +171,11 @@ def generate(suite, task_spec, demos, out_dir, seed=0, workers=2, max_attempts=N
             from libero.libero.envs import TASK_MAPPING
 
             env_name = TASK_MAPPING[info["problem_name"]].__name__
-            writer = DemoWriter(path, env_name, info, bddl_rel_name(task), text, kwargs, compression=compression)
+            extra = dict(render_record(render_meshes))
+            extra["object_poses"] = {"layout": "per object: position xyz (world), quaternion wxyz",
+                                     "objects": _object_names(suite, task.index, render_meshes)}
+            writer = DemoWriter(path, env_name, info, bddl_rel_name(task), text, kwargs, compression=compression,
+                                extra_env_args=extra)
             fixed = E.fixed_init_states(task)
             t0 = time.time()
             n_ok = n_try = 0
@@ -176,7 +183,8 @@ def generate(suite, task_spec, demos, out_dir, seed=0, workers=2, max_attempts=N
             aborted = None
             try:
                 jobs = (
-                    {"suite": suite, "task": task.index, "attempt": a, "seed": seed, "mode": "fresh", "render": True}
+                    {"suite": suite, "task": task.index, "attempt": a, "seed": seed, "mode": "fresh", "render": True,
+                     "render_meshes": str(render_meshes)}
                     for a in range(limit)
                 )
                 gen = runner.ordered(jobs, want=lambda: demos - n_ok)
@@ -244,7 +252,14 @@ def generate(suite, task_spec, demos, out_dir, seed=0, workers=2, max_attempts=N
     return report
 
 
-def expert_eval(suite, task_spec, episodes=50, workers=2, out=None):
+def _object_names(suite, index, render_meshes):
+    from .rollout import object_bodies
+
+    env, _, _ = _task_env(suite, index, render_meshes)
+    return object_bodies(env)[0]
+
+
+def expert_eval(suite, task_spec, episodes=50, workers=2, out=None, render_meshes=RenderMeshes.SIMPLIFIED):
     from .hdf5io import write_json_atomic
 
     if not 1 <= episodes <= 50:
@@ -252,13 +267,15 @@ def expert_eval(suite, task_spec, episodes=50, workers=2, out=None):
     tasks = E.resolve_tasks(suite, task_spec)
     tasks = check_supported(tasks, task_spec)
     runner = Runner(workers)
-    report = {"suite": suite, "episodes_per_task": episodes, "init_states": "libero fixed", "tasks": []}
+    report = {"suite": suite, "episodes_per_task": episodes, "init_states": "libero fixed",
+              **render_record(render_meshes), "tasks": []}
     t_all = time.time()
     try:
         for task in tasks:
             t0 = time.time()
             jobs = (
-                {"suite": suite, "task": task.index, "attempt": a, "seed": 0, "mode": "fixed", "render": False}
+                {"suite": suite, "task": task.index, "attempt": a, "seed": 0, "mode": "fixed", "render": False,
+                 "render_meshes": str(render_meshes)}
                 for a in range(episodes)
             )
             results = list(runner.ordered(jobs))

@@ -31,7 +31,8 @@ DEMO_ATTRS = ("num_samples", "model_file", "init_state")
 class DemoWriter:
     """Writes `<dir>/<task>_demo.hdf5` atomically (temp name, then rename)."""
 
-    def __init__(self, path, env_name, problem_info, bddl_file_name, bddl_text, env_kwargs, compression=None):
+    def __init__(self, path, env_name, problem_info, bddl_file_name, bddl_text, env_kwargs, compression=None,
+                 extra_env_args=None):
         import h5py
         import robosuite.macros as macros
 
@@ -54,6 +55,9 @@ class DemoWriter:
             "bddl_file": bddl_file_name,
             "env_kwargs": env_kwargs,
         }
+        # ours, beside LIBERO's keys (never inside env_kwargs, which LIBERO passes to
+        # the env constructor): render_meshes, render_mesh_settings, object_poses
+        env_args.update(extra_env_args or {})
         g.attrs["env_args"] = json.dumps(env_args)
         self.n = 0
         self.total = 0
@@ -72,6 +76,8 @@ class DemoWriter:
         og = ep.create_group("obs")
         for k in ("gripper_states", "joint_states", "ee_states", "ee_pos", "ee_ori", "agentview_rgb", "eye_in_hand_rgb"):
             self._ds(og, k, obs[k])
+        if obs.get("object_poses") is not None and np.asarray(obs["object_poses"]).size:
+            self._ds(og, "object_poses", np.asarray(obs["object_poses"], dtype=np.float64))
         dones = np.zeros(n, dtype=np.uint8)
         dones[-1] = 1
         rewards = np.zeros(n, dtype=np.uint8)

@@ -21,6 +21,7 @@ import os
 import numpy as np
 
 from .errors import SimError
+from .render_meshes import RenderMeshes
 
 CAMERAS = ("agentview_rgb", "eye_in_hand_rgb")
 STATES = ("joint_states", "gripper_states")
@@ -62,7 +63,17 @@ def _open_demos(path, episodes):
     return f, instruction, names
 
 
-def openloop(policy_dir, demo_file, episodes=None, slot=0, t_syn=1, top_k=None):
+def demo_render_meshes(data, path):
+    """The render a demo file records (env_args' render_meshes); LIBERO's own files,
+    which have no such key, were rendered with the original meshes."""
+    try:
+        env_args = json.loads(data.attrs["env_args"]) if "env_args" in data.attrs else {}
+    except ValueError as e:
+        raise SimError(f"{path}: `data` attribute `env_args` is not JSON ({e})")
+    return RenderMeshes.parse(env_args.get("render_meshes", RenderMeshes.ORIGINAL.value))
+
+
+def openloop(policy_dir, demo_file, episodes=None, slot=0, t_syn=1, top_k=None, render_meshes=None):
     """The open-loop report (a dict, format `dmpel.openloop`)."""
     import dmpel_py
 
@@ -70,6 +81,10 @@ def openloop(policy_dir, demo_file, episodes=None, slot=0, t_syn=1, top_k=None):
         raise SimError(f"{policy_dir}: no such checkpoint folder")
     f, instruction, names = _open_demos(demo_file, episodes)
     with f:
+        recorded = demo_render_meshes(f["data"], demo_file)
+        if render_meshes is not None and recorded is not render_meshes:
+            raise SimError(f"{demo_file}: `data` attribute `env_args` records render_meshes={recorded}, "
+                           f"not {render_meshes}")
         try:
             policy = dmpel_py.Policy(policy_dir, t_syn, top_k)
         except RuntimeError as e:
@@ -103,6 +118,7 @@ def openloop(policy_dir, demo_file, episodes=None, slot=0, t_syn=1, top_k=None):
         "policy": policy_dir,
         "demos": demo_file,
         "instruction": instruction,
+        "render_meshes": recorded.value,
         "episodes": len(names),
         "steps": int(true.shape[0]),
         "dims": list(dims),

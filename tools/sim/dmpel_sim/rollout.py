@@ -80,9 +80,12 @@ def render_states(env, states):
     import robosuite.utils.transform_utils as T
 
     E.set_cameras(env, True)
-    agent, eye, grip, joints, ee, robot = [], [], [], [], [], []
+    agent, eye, grip, joints, ee, robot, poses = [], [], [], [], [], [], []
+    names, bodies = object_bodies(env)
     for s in states:
         obs = E.set_sim_state(env, s)
+        d = env.sim.data._data
+        poses.append(np.concatenate([np.concatenate([d.xpos[b], d.xquat[b]]) for b in bodies]) if bodies else np.zeros(0))
         agent.append(obs["agentview_image"])
         eye.append(obs["robot0_eye_in_hand_image"])
         grip.append(obs["robot0_gripper_qpos"])
@@ -100,7 +103,17 @@ def render_states(env, states):
         "ee_pos": ee[:, :3],
         "ee_ori": ee[:, 3:],
         "robot_states": np.stack(robot, axis=0),
+        "object_poses": np.stack(poses, axis=0).astype(np.float64),
+        "object_names": names,
     }
+
+
+def object_bodies(env):
+    """The task's movable objects (LIBERO's objects_dict, sorted by name) and their root
+    body ids: what `obs/object_poses` records, 7 values each (world position xyz, then
+    orientation quaternion wxyz)."""
+    names = sorted(getattr(env, "objects_dict", {}) or {})
+    return names, [int(env.obj_body_id[n]) for n in names]
 
 
 def replay_actions(env, init_state, actions):
