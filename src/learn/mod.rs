@@ -28,7 +28,7 @@
 //! | module | what it is |
 //! |---|---|
 //! | [`policy`] | the base policy (METHOD.md §2): sub-modules, tokens, FiLM, temporal transformer, GMM head; presets `paper` and `cpu` |
-//! | [`encoders`] | the CLIP towers on raw frames and text (pretraining, the simulator); a word-level tokenizer for towers trained from scratch |
+//! | [`encoders`] | the CLIP towers on raw frames and text (pretraining, the simulator); a WordPiece tokenizer (pretraining words + letter pairs and letters) for towers trained from scratch, so unseen instructions stay distinct |
 //! | [`data`] | suite manifests, a task's episodes from prepared files and caches, T-step window batches |
 //! | [`train`] | AdamW + schedule + clipping over a set of vars |
 //! | [`checkpoint`] | pretrained and lifelong checkpoint folders (safetensors + JSON) |

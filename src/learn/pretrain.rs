@@ -3,7 +3,7 @@
 //! lifelong learning freezes and what `cache-embeddings` computes caches from.
 //!
 //! Encoders start from CLIP weights when given (`--clip DIR`, HF layout) or from scratch
-//! (seeded init and a word-level tokenizer built from the task instructions).
+//! (seeded init and a WordPiece tokenizer: the task instructions' words plus letter pieces for unseen words).
 
 use std::path::{Path, PathBuf};
 use std::time::Instant;
@@ -14,7 +14,7 @@ use candle_nn::VarBuilder;
 
 use super::checkpoint::{save_pretrained, varmap_tensors, PretrainedConfig};
 use super::data::{frame_batch, run_anchors, shuffle, Manifest, Source, TaskData};
-use super::encoders::{write_word_tokenizer, Encoders};
+use super::encoders::{write_wordpiece_tokenizer, Encoders};
 use super::policy::{init_vars, Inputs, Policy, PolicyConfig};
 use super::rng::SplitMix64;
 use super::train::{OptimConfig, Trainer};
@@ -105,7 +105,7 @@ pub fn pretrain(opts: &PretrainOptions, log: &dyn Fn(String)) -> anyhow::Result<
         }
         None => {
             tokenizer_path = work.path().join("tokenizer.json");
-            let vocab = write_word_tokenizer(&instructions, &tokenizer_path)?;
+            let vocab = write_wordpiece_tokenizer(&instructions, &tokenizer_path)?;
             cfg.clip.text_config.vocab_size = vocab;
             image_size = ImageSize::Native;
             ClipVision::new(&cfg.clip, enc_vb.clone())?;
