@@ -76,7 +76,7 @@ fn main() -> anyhow::Result<()> {
         };
         let actions = (Tensor::randn(0f32, 0.3, (batch, t, 7), &dev)?.tanh()? * 0.9)?;
         let mask = Tensor::ones((batch, t), DType::F32, &dev)?;
-        let r = x.router_input(&mask)?;
+        let r = x.router_input(&mask, &policy.norm)?;
         let mut step = || -> anyhow::Result<()> {
             let c = router.forward(&r, None)?;
             let out = policy.forward(&x, Some(&c), None)?;

@@ -406,3 +406,89 @@ fn pruning_removes_exactly_the_under_activated_experts() {
     assert_eq!(res["experts"][2].as_array().expect("experts").len(), 6);
     assert_eq!(res["experts"][2][0].as_u64().expect("n") as usize, sizes[0]);
 }
+
+fn max_diff(a: &[f32], b: &[f32]) -> f32 {
+    assert_eq!(a.len(), b.len());
+    a.iter().zip(b).map(|(x, y)| (x - y).abs()).fold(0f32, f32::max)
+}
+
+/// Issue 13: the pretrained checkpoint records the inputs' statistics; lifelong
+/// checkpoints carry them; the runtime on raw frames (what the simulator feeds) and the
+/// training path on cached windows see the same standardised inputs and act alike.
+#[test]
+fn runtime_on_raw_frames_matches_the_training_path_on_caches() {
+    use dmpel::learn::data::{cache_batch, Manifest, Sample, Source, TaskData};
+    use dmpel::learn::lifelong::inference_coefficients;
+    use dmpel::learn::runtime::{PolicyRuntime, RuntimeOptions};
+    let st = setup();
+    let pc = dmpel::learn::checkpoint::read_pretrained_config(&st.pretrained).expect("config");
+    let stats = pc.policy.input_stats.clone().expect("the pretrained checkpoint has input_stats");
+    let keys: Vec<&str> = stats.keys().map(String::as_str).collect();
+    assert_eq!(
+        keys,
+        [
+            "/embed/instruction",
+            "/embed/obs/agentview_rgb",
+            "/embed/obs/eye_in_hand_rgb",
+            "obs/gripper_states",
+            "obs/joint_states"
+        ]
+    );
+    assert_eq!(stats["/embed/instruction"].count, 3);
+    assert_eq!(stats["obs/joint_states"].count, 3 * (16 + 17 + 18));
+    let run = st.root.join("run-runtime");
+    ok(&lifelong("dmpel", &run, &["--stop-after", "1"]), "lifelong");
+    let ckpt = run.join("task-00");
+    let (meta, loaded) = load_lifelong(&ckpt, &Device::Cpu).expect("load");
+    assert_eq!(meta.policy.input_stats.as_ref(), Some(&stats), "the lifelong checkpoint carries the statistics");
+    let manifest = Manifest::load(&st.manifest).expect("manifest");
+    let task = TaskData::load(&manifest.tasks[0], &meta.policy, Source::Cache).expect("task from its cache");
+    let file = dmpel::format::reader::PreparedFile::open(&manifest.tasks[0].prepared).expect("prepared");
+    let keys = ["obs/agentview_rgb", "obs/eye_in_hand_rgb", "obs/joint_states", "obs/gripper_states"];
+    let arrays = file.read_episode(0, &keys).expect("episode 0");
+    let (h, w) = (arrays[0].shape[1], arrays[0].shape[2]);
+    let px = h * w * 3;
+    let (joint, gripper) = (arrays[2].to_f32(), arrays[3].to_f32());
+    let runtime = || {
+        let mut rt = PolicyRuntime::load(&ckpt, RuntimeOptions::default()).expect("runtime");
+        rt.reset(&task.instruction, 0).expect("reset");
+        rt
+    };
+    let act = |rt: &mut PolicyRuntime, s: usize| -> Vec<f32> {
+        let img = |c: usize| &arrays[c].data[s * px..(s + 1) * px];
+        rt.act(img(0), img(1), h, w, &joint[s * 7..(s + 1) * 7], &gripper[s * 2..(s + 1) * 2]).expect("act").to_vec()
+    };
+    let (t, len) = (meta.policy.context, task.episodes[0].len);
+    let mut rt = runtime();
+    let (mut worst_action, mut worst_input, mut worst_coef, mut checked) = (0f32, 0f32, 0f32, 0);
+    for s in 0..len {
+        let got = act(&mut rt, s);
+        if s + 1 < t {
+            continue;
+        }
+        // the training window ending at step s: the same T steps, the router on all of them
+        let b = cache_batch(
+            &[&task],
+            &[Sample { task: 0, episode: 0, start: s + 1 - t }],
+            &[0],
+            &meta.policy,
+            &Device::Cpu,
+        )
+        .expect("batch");
+        let c = inference_coefficients(&meta, loaded.router.as_ref(), &b.router_input, 0, None).expect("coefficients");
+        let out = loaded.policy.forward(&b.inputs, c.as_ref(), None).expect("forward");
+        let want: Vec<f32> = out.action(t - 1).and_then(|a| Ok(a.flatten_all()?.to_vec1()?)).expect("action");
+        worst_action = worst_action.max(max_diff(&got, &want));
+        let r: Vec<f32> = b.router_input.flatten_all().and_then(|r| r.to_vec1()).expect("router input");
+        worst_input = worst_input.max(max_diff(&rt.last_router_input().expect("router input"), &r));
+        // standardised: the image embeddings' offset (≈ their magnitude) is gone
+        assert!(r.iter().all(|x| x.abs() < 50.0), "router input not standardised: {r:?}");
+        let cv: Vec<f32> = c.expect("dmpel has coefficients").flatten_all().and_then(|c| c.to_vec1()).expect("c");
+        worst_coef = worst_coef.max(max_diff(&rt.last_coefficients().expect("coefficients"), &cv));
+        checked += 1;
+    }
+    assert!(checked >= 5, "{checked} windows compared");
+    assert!(worst_action < 1e-4, "runtime and training path act differently by {worst_action}");
+    assert!(worst_input < 1e-4, "standardised router inputs differ by {worst_input}");
+    assert!(worst_coef < 1e-4, "coefficients differ by {worst_coef}");
+}

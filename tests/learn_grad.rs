@@ -622,3 +622,35 @@ fn router_pruning_removes_exactly_those_outputs_and_growth_follows() {
     }
     assert!(r.prune(1, &[5]).is_err());
 }
+
+/// The input standardisation sits on differentiable paths (the tap path's pooled image
+/// embedding): its gradient must reach the input.
+#[test]
+fn input_standardisation_gradient() {
+    use dmpel::learn::normalize::{image_key, FeatureStats, InputNorm};
+    use dmpel::learn::policy::PolicyConfig;
+    let mut cfg = PolicyConfig::cpu(vec!["obs/agentview_rgb".into()]);
+    let n = cfg.image_dim;
+    let stats = FeatureStats {
+        mean: (0..n).map(|i| 0.7 + 0.001 * i as f32).collect(),
+        std: (0..n).map(|i| 0.005 + 0.0001 * i as f32).collect(),
+        min: vec![0.0; n],
+        max: vec![1.0; n],
+        count: 100,
+    };
+    cfg.input_stats = Some([(image_key("obs/agentview_rgb"), stats)].into_iter().collect());
+    let norm = InputNorm::new(&cfg, &Device::Cpu).unwrap();
+    let mut rng = SplitMix64::new(31);
+    let x = var(&mut rng, &[2, n]);
+    let w = randn(&mut rng, &[2, n]);
+    check_grad("input norm", &[("x", &x)], &|| weighted_sum(&norm.image(0, x.as_tensor())?, &w));
+    // unknown keys and wrong widths are refused
+    let mut bad = cfg.clone();
+    if let Some(s) = bad.input_stats.as_mut() {
+        let v = s.remove(&image_key("obs/agentview_rgb")).unwrap();
+        s.insert("obs/ee_pos".into(), v);
+    }
+    assert!(InputNorm::new(&bad, &Device::Cpu).unwrap_err().to_string().contains("obs/ee_pos"));
+    cfg.image_dim += 1;
+    assert!(InputNorm::new(&cfg, &Device::Cpu).is_err());
+}

@@ -12,6 +12,7 @@ use std::path::{Path, PathBuf};
 use candle_core::{Device, Tensor};
 use serde::{Deserialize, Serialize};
 
+use super::normalize::InputNorm;
 use super::policy::{Inputs, PolicyConfig};
 use super::rng::SplitMix64;
 use crate::embed::cache::{embed_topic, tap_topic, CacheFile, INSTRUCTION_TOPIC};
@@ -288,8 +289,8 @@ pub fn shuffle<T>(v: &mut [T], rng: &mut SplitMix64) {
     }
 }
 
-/// A batch from cached embeddings: inputs, actions (B, T, A), mask (B, T), and the
-/// router input (B, router_input).
+/// A batch from cached embeddings: RAW inputs (the policy standardises them), actions
+/// (B, T, A), mask (B, T), and the standardised router input (B, router_input).
 pub struct Batch {
     pub inputs: Inputs,
     pub actions: Tensor,
@@ -361,7 +362,10 @@ pub fn cache_batch(
         gripper: Tensor::from_vec(gripper, (b, t, cfg.gripper_dim), device)?,
     };
     let mask = Tensor::from_vec(mask, (b, t), device)?;
-    let router_input = inputs.router_input(&mask).map_err(|e| candle_core::Error::Msg(e.to_string()))?;
+    // the policy standardises its inputs itself; the router input is standardised here
+    let learn_err = |e: super::LearnError| candle_core::Error::Msg(e.to_string());
+    let norm = InputNorm::new(cfg, device).map_err(learn_err)?;
+    let router_input = inputs.router_input(&mask, &norm).map_err(learn_err)?;
     Ok(Batch {
         inputs,
         actions: Tensor::from_vec(actions, (b, t, cfg.action_dim), device)?,

@@ -30,6 +30,7 @@
 //! | [`policy`] | the base policy (METHOD.md §2): sub-modules, tokens, FiLM, temporal transformer, GMM head; presets `paper` and `cpu` |
 //! | [`encoders`] | the CLIP towers on raw frames and text (pretraining, the simulator); a WordPiece tokenizer (pretraining words + letter pairs and letters) for towers trained from scratch, so unseen instructions stay distinct |
 //! | [`data`] | suite manifests, a task's episodes from prepared files and caches, T-step window batches |
+//! | [`normalize`] | input standardisation: per-dimension stats in the checkpoint, the same in training and the runtime |
 //! | [`train`] | AdamW + schedule + clipping over a set of vars |
 //! | [`checkpoint`] | pretrained and lifelong checkpoint folders (safetensors + JSON) |
 //! | [`pretrain`] | `dmpel-learn pretrain`: multitask full fine-tuning, encoders included |
@@ -47,6 +48,7 @@ pub mod frozen;
 pub mod gmm;
 pub mod lifelong;
 pub mod lora;
+pub mod normalize;
 pub mod ops;
 pub mod policy;
 pub mod pretrain;

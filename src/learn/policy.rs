@@ -30,6 +30,7 @@ use super::film::Film;
 use super::frozen::Lin;
 use super::gmm::{gmm_nll, mode_mean};
 use super::lora::{LoraConfig, LoraLinear};
+use super::normalize::{InputNorm, InputStats};
 use super::ops::{gelu, layer_norm};
 use super::rng::SplitMix64;
 use super::tap::TapBlocks;
@@ -80,6 +81,10 @@ pub struct PolicyConfig {
     /// experts on q and v, from cached tokens ([`super::tap`]). None: cached embeddings.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub tap_block: Option<usize>,
+    /// Per-dimension statistics of the inputs, which the policy standardises with
+    /// ([`super::normalize`]); None (checkpoints before issue 13): raw inputs.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub input_stats: Option<InputStats>,
 }
 
 impl PolicyConfig {
@@ -108,6 +113,7 @@ impl PolicyConfig {
             bias_experts: false,
             clip,
             tap_block: None,
+            input_stats: None,
         }
     }
 
@@ -154,6 +160,7 @@ impl PolicyConfig {
             bias_experts: false,
             clip,
             tap_block: None,
+            input_stats: None,
         }
     }
 
@@ -192,8 +199,9 @@ pub struct Inputs {
 
 impl Inputs {
     /// The router's input r: per-sample means over the window's valid steps (mask
-    /// (B, T), 1 = valid) of every camera's embedding, the text, mean joint and gripper.
-    pub fn router_input(&self, mask: &Tensor) -> Result<Tensor> {
+    /// (B, T), 1 = valid) of every camera's embedding, the text, mean joint and gripper,
+    /// standardised by `norm` (the policy's [`InputNorm`]).
+    pub fn router_input(&self, mask: &Tensor, norm: &InputNorm) -> Result<Tensor> {
         let m = mask.unsqueeze(2)?; // (B, T, 1)
         let n = mask.sum_keepdim(1)?; // (B, 1)
         let mean = |x: &Tensor| -> Result<Tensor> { Ok(x.broadcast_mul(&m)?.sum(1)?.broadcast_div(&n)?) };
@@ -204,7 +212,7 @@ impl Inputs {
         parts.push(self.text.clone());
         parts.push(mean(&self.joint)?);
         parts.push(mean(&self.gripper)?);
-        Ok(Tensor::cat(&parts, 1)?.detach())
+        Ok(norm.router(&Tensor::cat(&parts, 1)?)?.detach())
     }
 }
 
@@ -262,6 +270,8 @@ pub struct Policy {
     layers: Vec<TemporalLayer>,
     ln_f: (Tensor, Tensor),
     pub head: Vec<LoraLinear>, // hidden, hidden, out
+    /// The inputs' standardisation (from `cfg.input_stats`), applied inside `forward`.
+    pub norm: InputNorm,
     device: Device,
 }
 
@@ -338,7 +348,8 @@ impl Policy {
             }
             None => None,
         };
-        Ok(Policy { cfg, tap, vision, text, joint, gripper, film, pos, kinds, layers, ln_f, head, device })
+        let norm = InputNorm::new(&cfg, &device)?;
+        Ok(Policy { cfg, tap, vision, text, joint, gripper, film, pos, kinds, layers, ln_f, head, norm, device })
     }
 
     pub fn device(&self) -> &Device {
@@ -451,8 +462,9 @@ impl Policy {
         self.lora_layers_mut().into_iter().flat_map(|(_, l)| l.library.trainable_vars()).collect()
     }
 
-    /// Runs the policy: `c` holds the coefficients (B, M·D) or `None` when there are no
-    /// experts; `dropout` draws the transformer's dropout masks (training only).
+    /// Runs the policy on RAW inputs (standardised here, by `self.norm`): `c` holds the
+    /// coefficients (B, M·D) or `None` when there are no experts; `dropout` draws the
+    /// transformer's dropout masks (training only).
     pub fn forward(&self, x: &Inputs, c: Option<&Tensor>, mut dropout: Option<&mut SplitMix64>) -> Result<GmmOut> {
         let cfg = &self.cfg;
         let (b, t, _) = x.joint.dims3()?;
@@ -470,27 +482,30 @@ impl Policy {
             _ => vec![Tensor::zeros((b, 1), DType::F32, &self.device)?; SUBMODULES.len()],
         };
         let e = cfg.embed;
-        let text = self.text.forward(&x.text, &groups[TEXT])?; // (B, text_dim)
-        let mut tokens =
-            vec![self.joint.forward(&x.joint, &groups[STATE])?, self.gripper.forward(&x.gripper, &groups[STATE])?];
+        let norm = &self.norm;
+        let text = self.text.forward(&norm.text(&x.text)?, &groups[TEXT])?; // (B, text_dim)
+        let mut tokens = vec![
+            self.joint.forward(&norm.joint(&x.joint)?, &groups[STATE])?,
+            self.gripper.forward(&norm.gripper(&x.gripper)?, &groups[STATE])?,
+        ];
         match (&self.tap, &x.taps) {
             (Some(tap), Some(taps)) => {
                 // the vision group's coefficients, one row per (sample, step)
                 let cv = &groups[VISION];
                 let de = cv.dim(1)?;
                 let cv = cv.unsqueeze(1)?.broadcast_as((b, t, de))?.contiguous()?.reshape((b * t, de))?;
-                for (l, tk) in self.vision.iter().zip(taps) {
+                for (c, (l, tk)) in self.vision.iter().zip(taps).enumerate() {
                     let (_, _, s, h) = tk.dims4()?;
                     let pooled = tap.forward(&tk.reshape((b * t, s, h))?, &cv)?.reshape((b, t, h))?;
-                    tokens.push(l.forward(&pooled, &groups[VISION])?);
+                    tokens.push(l.forward(&norm.image(c, &pooled)?, &groups[VISION])?);
                 }
             }
             (Some(_), None) => {
                 return Err(shape_err("policy", "the tap path needs the tapped tokens (cache --tap-block)"))
             }
             _ => {
-                for (l, im) in self.vision.iter().zip(&x.images) {
-                    tokens.push(l.forward(im, &groups[VISION])?);
+                for (c, (l, im)) in self.vision.iter().zip(&x.images).enumerate() {
+                    tokens.push(l.forward(&norm.image(c, im)?, &groups[VISION])?);
                 }
             }
         }

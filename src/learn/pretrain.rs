@@ -4,6 +4,11 @@
 //!
 //! Encoders start from CLIP weights when given (`--clip DIR`, HF layout) or from scratch
 //! (seeded init and a WordPiece tokenizer: the task instructions' words plus letter pieces for unseen words).
+//!
+//! Input statistics ([`super::normalize`]): the joint and gripper states are standardised
+//! from the start; at the end the final encoders embed the frames and instructions once
+//! more, their statistics are recorded in `config.json` (`policy.input_stats`) and folded
+//! into the layers that read the embeddings, so the checkpoint computes what it learned.
 
 use std::path::{Path, PathBuf};
 use std::time::Instant;
@@ -15,6 +20,7 @@ use candle_nn::VarBuilder;
 use super::checkpoint::{save_pretrained, varmap_tensors, PretrainedConfig};
 use super::data::{frame_batch, run_anchors, shuffle, Manifest, Source, TaskData};
 use super::encoders::{write_wordpiece_tokenizer, Encoders};
+use super::normalize::{fold_embedding_stats, image_key, InputStats, RunningStats, GRIPPER_KEY, JOINT_KEY, TEXT_KEY};
 use super::policy::{init_vars, Inputs, Policy, PolicyConfig};
 use super::rng::SplitMix64;
 use super::train::{OptimConfig, Trainer};
@@ -79,6 +85,8 @@ pub fn pretrain(opts: &PretrainOptions, log: &dyn Fn(String)) -> anyhow::Result<
     let steps: usize = tasks.iter().map(|t| t.steps()).sum();
     log(format!("pretrain: {} tasks, {} steps loaded in {:.1}s", tasks.len(), steps, t0.elapsed().as_secs_f64()));
     let instructions: Vec<String> = tasks.iter().map(|t| t.instruction.clone()).collect();
+    // the states are standardised from the start (their statistics do not depend on the encoders)
+    cfg.input_stats = Some(state_stats(&tasks, &cfg));
     let image_size;
     match &opts.clip {
         Some(dir) => {
@@ -170,6 +178,18 @@ pub fn pretrain(opts: &PretrainOptions, log: &dyn Fn(String)) -> anyhow::Result<
         losses.push(mean);
         log(format!("pretrain: epoch {epoch}/{} loss {mean:.4} ({:.1}s)", opts.epochs, te.elapsed().as_secs_f64()));
     }
+    // the embeddings' statistics with the final encoders, folded into the layers reading them
+    let t_stats = Instant::now();
+    enc.set_differentiable(false);
+    let emb = embedding_stats(&enc, &tasks, &instructions, &cfg, dev)?;
+    fold_embedding_stats(&varmap, &cfg, &emb)?;
+    for (k, st) in &emb {
+        let mean_abs = st.mean.iter().map(|x| x.abs() as f64).sum::<f64>() / st.dim().max(1) as f64;
+        let mean_std = st.std.iter().map(|&x| x as f64).sum::<f64>() / st.dim().max(1) as f64;
+        log(format!("pretrain: {k}: {} samples, mean |mean| {mean_abs:.4}, mean std {mean_std:.5}", st.count));
+    }
+    cfg.input_stats.get_or_insert_with(Default::default).extend(emb);
+    log(format!("pretrain: input statistics in {:.1}s", t_stats.elapsed().as_secs_f64()));
     let pcfg = PretrainedConfig {
         format: crate::embed::POLICY_FORMAT.into(),
         clip: cfg.clip.clone(),
@@ -184,6 +204,57 @@ pub fn pretrain(opts: &PretrainOptions, log: &dyn Fn(String)) -> anyhow::Result<
         "optim": opts.optim, "batch": opts.batch, "wall_s": t0.elapsed().as_secs_f64()});
     std::fs::write(opts.out.join("state.json"), serde_json::to_string_pretty(&state)?)?;
     Ok(opts.out.clone())
+}
+
+/// Statistics of the joint and gripper states over every step of every task.
+fn state_stats(tasks: &[TaskData], cfg: &PolicyConfig) -> InputStats {
+    let (mut joint, mut gripper) = (RunningStats::new(cfg.joint_dim), RunningStats::new(cfg.gripper_dim));
+    for ep in tasks.iter().flat_map(|t| &t.episodes) {
+        joint.push_rows(&ep.joint);
+        gripper.push_rows(&ep.gripper);
+    }
+    InputStats::from([(JOINT_KEY.to_string(), joint.finish()), (GRIPPER_KEY.to_string(), gripper.finish())])
+}
+
+/// At most this many frames per camera go into the image-embedding statistics (evenly
+/// strided over the data set), so the pass stays short on large pretraining sets.
+const STATS_FRAMES: usize = 20_000;
+
+/// Statistics of every camera's image embedding (the final encoders on the pretraining
+/// frames) and of the text embedding (one sample per task instruction).
+fn embedding_stats(
+    enc: &Encoders,
+    tasks: &[TaskData],
+    instructions: &[String],
+    cfg: &PolicyConfig,
+    dev: &Device,
+) -> anyhow::Result<InputStats> {
+    let total: usize = tasks.iter().map(|t| t.steps()).sum();
+    let stride = total.div_ceil(STATS_FRAMES).max(1);
+    let mut out = InputStats::new();
+    for (c, camera) in cfg.cameras.iter().enumerate() {
+        let mut rs = RunningStats::new(cfg.image_dim);
+        let mut i = 0usize;
+        for t in tasks {
+            let px = t.frame.0 * t.frame.1 * 3;
+            for ep in &t.episodes {
+                let picked: Vec<usize> = (0..ep.len).filter(|s| (i + s).is_multiple_of(stride)).collect();
+                i += ep.len;
+                for chunk in picked.chunks(64) {
+                    let frames: Vec<u8> =
+                        chunk.iter().flat_map(|&s| ep.frames[c][s * px..(s + 1) * px].iter().copied()).collect();
+                    let e = enc.embed_frames(&frames, dev)?; // (n, image_dim)
+                    rs.push_rows(&e.flatten_all()?.to_vec1::<f32>()?);
+                }
+            }
+        }
+        out.insert(image_key(camera), rs.finish());
+    }
+    let texts = enc.embed_texts(&instructions.iter().map(String::as_str).collect::<Vec<_>>())?;
+    let mut rs = RunningStats::new(cfg.text_dim);
+    rs.push_rows(&texts.flatten_all()?.to_vec1::<f32>()?);
+    out.insert(TEXT_KEY.to_string(), rs.finish());
+    Ok(out)
 }
 
 /// Reads a pretrained checkpoint's encoders for inference (frozen, fused kernels).

@@ -6,6 +6,8 @@
 //! f16 rounding when the caches were f16), recomputes the router's coefficients every
 //! `t_syn` steps (reusing them in between), and returns the mean of the likeliest GMM mode
 //! of the newest step.
+//! Its inputs are raw; the policy standardises them with the checkpoint's statistics,
+//! exactly as in training ([`super::normalize`]).
 //!
 //! It loads a lifelong checkpoint (`policy.json`, see [`super::checkpoint`]) or a
 //! pretrained one (`config.json`: the policy without experts).
@@ -57,6 +59,8 @@ pub struct PolicyRuntime {
     history: VecDeque<Step>,
     steps: usize,
     coefficients: Option<Tensor>,
+    /// The standardised router input of the last recomputation of the coefficients.
+    router_input: Option<Tensor>,
 }
 
 fn round_f16(v: &mut [f32]) {
@@ -118,6 +122,7 @@ impl PolicyRuntime {
             history: VecDeque::new(),
             steps: 0,
             coefficients: None,
+            router_input: None,
         })
     }
 
@@ -137,6 +142,7 @@ impl PolicyRuntime {
         self.history.clear();
         self.steps = 0;
         self.coefficients = None;
+        self.router_input = None;
         Ok(())
     }
 
@@ -236,9 +242,10 @@ impl PolicyRuntime {
         };
         if self.steps.is_multiple_of(self.opts.t_syn) || self.coefficients.is_none() {
             let mask = Tensor::ones((1, t), candle_core::DType::F32, dev)?;
-            let r = inputs.router_input(&mask)?;
+            let r = inputs.router_input(&mask, &self.loaded.policy.norm)?;
             self.coefficients =
                 inference_coefficients(&self.meta, self.loaded.router.as_ref(), &r, self.slot, self.opts.top_k)?;
+            self.router_input = Some(r);
         }
         let out = self.loaded.policy.forward(&inputs, self.coefficients.as_ref(), None)?;
         let a: Vec<f32> = out.action(t - 1)?.flatten_all()?.to_vec1()?;
@@ -255,6 +262,12 @@ impl PolicyRuntime {
     /// methods without experts.
     pub fn last_coefficients(&self) -> Option<Vec<f32>> {
         self.coefficients.as_ref().and_then(|c| c.flatten_all().ok()).and_then(|c| c.to_vec1().ok())
+    }
+
+    /// The standardised router input behind the last coefficients (what training sees
+    /// as `Batch::router_input`).
+    pub fn last_router_input(&self) -> Option<Vec<f32>> {
+        self.router_input.as_ref().and_then(|c| c.flatten_all().ok()).and_then(|c| c.to_vec1().ok())
     }
 
     pub fn submodules(&self) -> Vec<String> {
