@@ -418,6 +418,7 @@ fn max_diff(a: &[f32], b: &[f32]) -> f32 {
 #[test]
 fn runtime_on_raw_frames_matches_the_training_path_on_caches() {
     use dmpel::learn::data::{cache_batch, Manifest, Sample, Source, TaskData};
+    use dmpel::learn::gmm::ActionChoice;
     use dmpel::learn::lifelong::inference_coefficients;
     use dmpel::learn::runtime::{PolicyRuntime, RuntimeOptions};
     let st = setup();
@@ -436,6 +437,7 @@ fn runtime_on_raw_frames_matches_the_training_path_on_caches() {
     );
     assert_eq!(stats["/embed/instruction"].count, 3);
     assert_eq!(stats["obs/joint_states"].count, 3 * (16 + 17 + 18));
+    assert_eq!(pc.policy.min_std, dmpel::learn::gmm::MIN_STD);
     let run = st.root.join("run-runtime");
     ok(&lifelong("dmpel", &run, &["--stop-after", "1"]), "lifelong");
     let ckpt = run.join("task-00");
@@ -449,8 +451,9 @@ fn runtime_on_raw_frames_matches_the_training_path_on_caches() {
     let (h, w) = (arrays[0].shape[1], arrays[0].shape[2]);
     let px = h * w * 3;
     let (joint, gripper) = (arrays[2].to_f32(), arrays[3].to_f32());
-    let runtime = || {
-        let mut rt = PolicyRuntime::load(&ckpt, RuntimeOptions::default()).expect("runtime");
+    let runtime = |action, seed| {
+        let opts = RuntimeOptions { action, seed, ..RuntimeOptions::default() };
+        let mut rt = PolicyRuntime::load(&ckpt, opts).expect("runtime");
         rt.reset(&task.instruction, 0).expect("reset");
         rt
     };
@@ -459,7 +462,7 @@ fn runtime_on_raw_frames_matches_the_training_path_on_caches() {
         rt.act(img(0), img(1), h, w, &joint[s * 7..(s + 1) * 7], &gripper[s * 2..(s + 1) * 2]).expect("act").to_vec()
     };
     let (t, len) = (meta.policy.context, task.episodes[0].len);
-    let mut rt = runtime();
+    let mut rt = runtime(ActionChoice::Mode, 0);
     let (mut worst_action, mut worst_input, mut worst_coef, mut checked) = (0f32, 0f32, 0f32, 0);
     for s in 0..len {
         let got = act(&mut rt, s);
@@ -477,7 +480,8 @@ fn runtime_on_raw_frames_matches_the_training_path_on_caches() {
         .expect("batch");
         let c = inference_coefficients(&meta, loaded.router.as_ref(), &b.router_input, 0, None).expect("coefficients");
         let out = loaded.policy.forward(&b.inputs, c.as_ref(), None).expect("forward");
-        let want: Vec<f32> = out.action(t - 1).and_then(|a| Ok(a.flatten_all()?.to_vec1()?)).expect("action");
+        let want: Vec<f32> =
+            out.action(t - 1, ActionChoice::Mode, None).and_then(|a| Ok(a.flatten_all()?.to_vec1()?)).expect("action");
         worst_action = worst_action.max(max_diff(&got, &want));
         let r: Vec<f32> = b.router_input.flatten_all().and_then(|r| r.to_vec1()).expect("router input");
         worst_input = worst_input.max(max_diff(&rt.last_router_input().expect("router input"), &r));
@@ -491,4 +495,12 @@ fn runtime_on_raw_frames_matches_the_training_path_on_caches() {
     assert!(worst_action < 1e-4, "runtime and training path act differently by {worst_action}");
     assert!(worst_input < 1e-4, "standardised router inputs differ by {worst_input}");
     assert!(worst_coef < 1e-4, "coefficients differ by {worst_coef}");
+    // the other action choices: gripper-sign gives exactly ±1; sampling is seeded
+    let mut gs = runtime(ActionChoice::GripperSign, 0);
+    let (mut a1, mut a2) = (runtime(ActionChoice::Sample, 7), runtime(ActionChoice::Sample, 7));
+    for s in 0..len {
+        let g = act(&mut gs, s);
+        assert!(g[6] == 1.0 || g[6] == -1.0, "gripper {}", g[6]);
+        assert_eq!(act(&mut a1, s), act(&mut a2, s), "same seed, same draws");
+    }
 }

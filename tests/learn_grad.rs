@@ -10,7 +10,7 @@ use candle_nn::VarBuilder;
 use dmpel::learn::attention::BlockCausalAttention;
 use dmpel::learn::film::Film;
 use dmpel::learn::frozen::frozen_linear;
-use dmpel::learn::gmm::{gmm_nll, mode_mean};
+use dmpel::learn::gmm::{gmm_nll, mode_mean, MIN_STD};
 use dmpel::learn::lora::LoraLinear;
 use dmpel::learn::ops::{gelu, layer_norm, softmax_last_dim, softplus};
 use dmpel::learn::rng::SplitMix64;
@@ -493,16 +493,23 @@ fn gmm_nll_gradient_and_value() {
     let (mu, sc, lg) = (var(&mut rng, &[b, k, a]), var(&mut rng, &[b, k, a]), var(&mut rng, &[b, k]));
     let act = Var::from_tensor(&(randn(&mut rng, &[b, a]) * 0.5).unwrap().tanh().unwrap()).unwrap();
     let vars = [("means", &mu), ("scales", &sc), ("logits", &lg), ("actions", &act)];
-    check_grad("gmm_nll", &vars, &|| Ok(gmm_nll(&mu, &sc, &lg, &act)?.sum_all()?));
+    check_grad("gmm_nll", &vars, &|| Ok(gmm_nll(&mu, &sc, &lg, &act, MIN_STD)?.sum_all()?));
 
     // One mode, one dimension: the plain Gaussian NLL.
     let t = |v: f64, s: &[usize]| Tensor::full(v, s, &Device::Cpu).unwrap();
-    let nll = gmm_nll(&t(0.3, &[1, 1, 1]), &t(0.2, &[1, 1, 1]), &t(5.0, &[1, 1]), &t(0.1, &[1, 1])).unwrap();
-    let (m, s) = (0.3f64.tanh(), (1.0 + 0.2f64.exp()).ln() + 1e-4);
-    let want = 0.5 * ((0.1 - m) / s).powi(2) + s.ln() + 0.5 * (2.0 * std::f64::consts::PI).ln();
-    assert!((nll.to_vec1::<f64>().unwrap()[0] - want).abs() < 1e-12);
+    for min_std in [MIN_STD, 0.05] {
+        let nll =
+            gmm_nll(&t(0.3, &[1, 1, 1]), &t(0.2, &[1, 1, 1]), &t(5.0, &[1, 1]), &t(0.1, &[1, 1]), min_std).unwrap();
+        let (m, s) = (0.3f64.tanh(), (1.0 + 0.2f64.exp()).ln() + min_std);
+        let want = 0.5 * ((0.1 - m) / s).powi(2) + s.ln() + 0.5 * (2.0 * std::f64::consts::PI).ln();
+        assert!((nll.to_vec1::<f64>().unwrap()[0] - want).abs() < 1e-12);
+    }
+    // --min-std bounds the NLL from below: a constant dimension cannot win the loss
+    let exact = gmm_nll(&t(0.3, &[1, 1, 1]), &t(-30.0, &[1, 1, 1]), &t(5.0, &[1, 1]), &t(0.3f64.tanh(), &[1, 1]), 0.05);
+    let floor = 0.05f64.ln() + 0.5 * (2.0 * std::f64::consts::PI).ln();
+    assert!((exact.unwrap().to_vec1::<f64>().unwrap()[0] - floor).abs() < 1e-9);
     // Far-away actions with tiny std stay finite (log-sum-exp).
-    let far = gmm_nll(&mu, &t(-30.0, &[b, k, a]), &lg, &t(0.99, &[b, a])).unwrap();
+    let far = gmm_nll(&mu, &t(-30.0, &[b, k, a]), &lg, &t(0.99, &[b, a]), MIN_STD).unwrap();
     assert!(far.to_vec1::<f64>().unwrap().iter().all(|v| v.is_finite() && *v > 0.0));
 }
 

@@ -8,6 +8,7 @@
 
 use std::path::Path;
 
+use dmpel::learn::gmm::ActionChoice;
 use dmpel::learn::runtime::{PolicyRuntime, RuntimeOptions};
 use pyo3::exceptions::{PyRuntimeError, PyValueError};
 use pyo3::prelude::*;
@@ -24,22 +25,31 @@ fn runtime_err(e: anyhow::Error) -> PyErr {
 struct Policy {
     runtime: PolicyRuntime,
     checkpoint: String,
+    action: ActionChoice,
 }
 
 #[pymethods]
 impl Policy {
     #[new]
-    #[pyo3(signature = (checkpoint_dir, t_syn = 1, top_k = None))]
-    fn new(py: Python<'_>, checkpoint_dir: &str, t_syn: usize, top_k: Option<usize>) -> PyResult<Self> {
+    #[pyo3(signature = (checkpoint_dir, t_syn = 1, top_k = None, action = "mode", seed = 0))]
+    fn new(
+        py: Python<'_>,
+        checkpoint_dir: &str,
+        t_syn: usize,
+        top_k: Option<usize>,
+        action: &str,
+        seed: u64,
+    ) -> PyResult<Self> {
         if t_syn == 0 {
             return Err(PyValueError::new_err("t_syn must be at least 1"));
         }
         if top_k == Some(0) {
             return Err(PyValueError::new_err("top_k must be at least 1"));
         }
-        let opts = RuntimeOptions { t_syn, top_k, ..RuntimeOptions::default() };
+        let action: ActionChoice = action.parse().map_err(PyValueError::new_err)?;
+        let opts = RuntimeOptions { t_syn, top_k, action, seed, ..RuntimeOptions::default() };
         let runtime = py.detach(|| PolicyRuntime::load(Path::new(checkpoint_dir), opts)).map_err(runtime_err)?;
-        Ok(Self { runtime, checkpoint: checkpoint_dir.to_string() })
+        Ok(Self { runtime, checkpoint: checkpoint_dir.to_string(), action })
     }
 
     /// Start an episode with the task instruction and the lifelong slot.
@@ -91,8 +101,14 @@ impl Policy {
         self.runtime.submodules()
     }
 
+    /// How actions are read from the GMM: `mode`, `sample` or `gripper-sign`.
+    #[getter]
+    fn action(&self) -> &'static str {
+        self.action.name()
+    }
+
     fn __repr__(&self) -> String {
-        format!("Policy({:?})", self.checkpoint)
+        format!("Policy({:?}, action={:?})", self.checkpoint, self.action.name())
     }
 }
 

@@ -1,20 +1,63 @@
 //! The GMM action head's loss: negative log-likelihood of the demonstrated action under a
 //! mixture of K diagonal Gaussians, and the inference action (mean of the likeliest mode).
 //!
-//! Raw head outputs: means (B, K, A) → tanh; scales (B, K, A) → std = softplus + 1e-4;
-//! logits (B, K) → mixture weights by softmax.
+//! Raw head outputs: means (B, K, A) → tanh; scales (B, K, A) → std = softplus + min_std
+//! (the policy's `min_std`, 1e-4 by default); logits (B, K) → mixture weights by softmax.
+//!
+//! The inference action is one of [`ActionChoice`].
 
 use candle_core::{DType, Tensor, D};
+use serde::{Deserialize, Serialize};
 
 use super::ops::{log_sum_exp_keepdim, softplus};
+use super::rng::SplitMix64;
 use super::{shape_err, Result};
 
-/// The floor added to softplus(scale) (the release's `min_std`).
+/// The default floor added to softplus(scale) (the release's `min_std`).
 pub const MIN_STD: f64 = 1e-4;
 
-/// Per-sample NLL (B): −log Σ_k π_k N(a | tanh(μ_k), diag(σ_k²)).
+/// How the action is read from the mixture at inference. The gripper is the last
+/// action dimension; LIBERO's gripper command is −1 (open) or +1 (close).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "kebab-case")]
+pub enum ActionChoice {
+    /// tanh of the mean of the mode with the largest logit (the paper's inference).
+    #[default]
+    Mode,
+    /// A mode drawn by the mixture weights (seeded), its mean: the release's sampling
+    /// with its low-noise evaluation (std 1e-4, so the draw is the mode's mean).
+    Sample,
+    /// The gripper by the sign that holds most of the mixture's probability mass,
+    /// Σ_k π_k P_k(sign), at exactly ±1; the arm from the mode that contributes most of
+    /// that sign's mass (argmax_k π_k P_k(sign)).
+    GripperSign,
+}
+
+impl ActionChoice {
+    pub fn name(self) -> &'static str {
+        match self {
+            ActionChoice::Mode => "mode",
+            ActionChoice::Sample => "sample",
+            ActionChoice::GripperSign => "gripper-sign",
+        }
+    }
+}
+
+impl std::str::FromStr for ActionChoice {
+    type Err = String;
+    fn from_str(s: &str) -> std::result::Result<Self, String> {
+        match s {
+            "mode" => Ok(ActionChoice::Mode),
+            "sample" => Ok(ActionChoice::Sample),
+            "gripper-sign" | "gripper_sign" => Ok(ActionChoice::GripperSign),
+            other => Err(format!("action `{other}`: expected mode, sample or gripper-sign")),
+        }
+    }
+}
+
+/// Per-sample NLL (B): −log Σ_k π_k N(a | tanh(μ_k), diag(σ_k²)), σ = softplus + `min_std`.
 /// means, scales (B, K, A); logits (B, K); actions (B, A).
-pub fn gmm_nll(means: &Tensor, scales: &Tensor, logits: &Tensor, actions: &Tensor) -> Result<Tensor> {
+pub fn gmm_nll(means: &Tensor, scales: &Tensor, logits: &Tensor, actions: &Tensor, min_std: f64) -> Result<Tensor> {
     let (b, k, a) = means.dims3()?;
     if scales.dims() != [b, k, a] || logits.dims() != [b, k] || actions.dims() != [b, a] {
         return Err(shape_err(
@@ -29,7 +72,7 @@ pub fn gmm_nll(means: &Tensor, scales: &Tensor, logits: &Tensor, actions: &Tenso
         ));
     }
     let mu = means.tanh()?; // (B, K, A)
-    let std = (softplus(scales)? + MIN_STD)?; // (B, K, A)
+    let std = (softplus(scales)? + min_std)?; // (B, K, A)
     let z = actions.unsqueeze(1)?.broadcast_sub(&mu)?.div(&std)?; // (B, K, A)
     let half_log_2pi = 0.5 * (2.0 * std::f64::consts::PI).ln();
     let log_comp = ((z.sqr()? * -0.5)? - std.log()?)?.affine(1.0, -half_log_2pi)?.sum(D::Minus1)?; // (B, K)
@@ -44,4 +87,141 @@ pub fn mode_mean(means: &Tensor, logits: &Tensor) -> Result<Tensor> {
     let best = logits.argmax_keepdim(D::Minus1)?.to_dtype(DType::U32)?; // (B, 1)
     let idx = best.unsqueeze(2)?.broadcast_as((b, 1, a))?.contiguous()?; // (B, 1, A)
     Ok(means.contiguous()?.gather(&idx, 1)?.squeeze(1)?.tanh()?)
+}
+
+/// Standard normal CDF Φ(x) (erfc by Numerical Recipes' Chebyshev fit, |error| < 1.2e-7).
+fn normal_cdf(x: f64) -> f64 {
+    let z = x.abs() / std::f64::consts::SQRT_2;
+    let t = 1.0 / (1.0 + 0.5 * z);
+    let poly = -z * z - 1.265_512_23
+        + t * (1.000_023_68
+            + t * (0.374_091_96
+                + t * (0.096_784_18
+                    + t * (-0.186_288_06
+                        + t * (0.278_868_07
+                            + t * (-1.135_203_98 + t * (1.488_515_87 + t * (-0.822_152_23 + t * 0.170_872_77))))))));
+    let erfc = t * poly.exp();
+    if x >= 0.0 {
+        1.0 - 0.5 * erfc
+    } else {
+        0.5 * erfc
+    }
+}
+
+/// The inference action (B, A) by `choice`; `rng` draws the modes of
+/// [`ActionChoice::Sample`] (required for it). means, scales (B, K, A), logits (B, K).
+pub fn choose_action(
+    means: &Tensor,
+    scales: &Tensor,
+    logits: &Tensor,
+    min_std: f64,
+    choice: ActionChoice,
+    rng: Option<&mut SplitMix64>,
+) -> Result<Tensor> {
+    if choice == ActionChoice::Mode {
+        return mode_mean(means, logits);
+    }
+    let (b, k, a) = means.dims3()?;
+    if scales.dims() != [b, k, a] || logits.dims() != [b, k] || a == 0 || k == 0 {
+        return Err(shape_err(
+            "choose_action",
+            format!("means {:?}, scales {:?}, logits {:?}", means.dims(), scales.dims(), logits.dims()),
+        ));
+    }
+    let to64 = |t: &Tensor| t.to_dtype(DType::F64);
+    let mu: Vec<Vec<Vec<f64>>> = to64(&means.tanh()?)?.to_vec3()?;
+    let sd: Vec<Vec<Vec<f64>>> = to64(&(softplus(scales)? + min_std)?)?.to_vec3()?;
+    let lg: Vec<Vec<f64>> = to64(logits)?.to_vec2()?;
+    let mut rng = rng;
+    let mut out = Vec::with_capacity(b * a);
+    for i in 0..b {
+        let top = lg[i].iter().copied().fold(f64::NEG_INFINITY, f64::max);
+        let w: Vec<f64> = lg[i].iter().map(|l| (l - top).exp()).collect();
+        let total: f64 = w.iter().sum();
+        let pi: Vec<f64> = w.iter().map(|x| x / total).collect();
+        match choice {
+            ActionChoice::Mode => unreachable!("handled above"),
+            ActionChoice::Sample => {
+                let r = rng.as_deref_mut().ok_or_else(|| shape_err("choose_action", "sampling needs a generator"))?;
+                let u = r.uniform();
+                let mut acc = 0.0;
+                let j = pi.iter().position(|p| {
+                    acc += p;
+                    u < acc
+                });
+                out.extend(&mu[i][j.unwrap_or(k - 1)]);
+            }
+            ActionChoice::GripperSign => {
+                let g = a - 1;
+                // P_k(gripper > 0) of every mode, and the mixture's mass on the positive side
+                let pos: Vec<f64> = (0..k).map(|j| normal_cdf(mu[i][j][g] / sd[i][j][g])).collect();
+                let mass: f64 = pi.iter().zip(&pos).map(|(p, q)| p * q).sum();
+                let positive = mass >= 0.5;
+                let side = |j: usize| pi[j] * if positive { pos[j] } else { 1.0 - pos[j] };
+                let best = (0..k).max_by(|&x, &y| side(x).total_cmp(&side(y))).unwrap_or(0);
+                out.extend(&mu[i][best][..g]);
+                out.push(if positive { 1.0 } else { -1.0 });
+            }
+        }
+    }
+    Ok(Tensor::from_vec(out, (b, a), means.device())?.to_dtype(means.dtype())?)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use candle_core::Device;
+
+    fn t3(v: Vec<f64>, s: (usize, usize, usize)) -> Tensor {
+        Tensor::from_vec(v, s, &Device::Cpu).expect("tensor")
+    }
+
+    #[test]
+    fn normal_cdf_values() {
+        assert!((normal_cdf(0.0) - 0.5).abs() < 1e-7);
+        assert!((normal_cdf(1.0) - 0.841_344_746).abs() < 1e-6);
+        assert!((normal_cdf(-1.959_964) - 0.025).abs() < 1e-6);
+    }
+
+    /// Two modes, action (arm, gripper): mode 0 likeliest (weight 0.4 + ...) says close
+    /// with a wide std, modes 1 and 2 say open: the mass is on open.
+    #[test]
+    fn gripper_sign_follows_the_probability_mass() {
+        let atanh = |x: f64| 0.5 * ((1.0 + x) / (1.0 - x)).ln();
+        let means = t3(vec![atanh(0.5), atanh(0.9), atanh(-0.2), atanh(-0.8), atanh(-0.3), atanh(-0.7)], (1, 3, 2));
+        // std: softplus(s) + min; large s ≈ s
+        let scales = t3(vec![-20.0, 5.0, -20.0, -20.0, -20.0, -20.0], (1, 3, 2));
+        let logits = Tensor::from_vec(vec![0.4f64.ln(), 0.35f64.ln(), 0.25f64.ln()], (1, 3), &Device::Cpu).expect("l");
+        let mode: Vec<f64> = mode_mean(&means, &logits).and_then(|t| Ok(t.to_vec2()?)).expect("mode")[0].clone();
+        assert!((mode[0] - 0.5).abs() < 1e-9 && (mode[1] - 0.9).abs() < 1e-9);
+        let gs: Vec<f64> = choose_action(&means, &scales, &logits, 1e-4, ActionChoice::GripperSign, None)
+            .and_then(|t| Ok(t.to_vec2()?))
+            .expect("gripper sign")[0]
+            .clone();
+        // P(open) = 0.4·(1 − Φ(0.9/5)) + 0.35 + 0.25 > 0.5; the arm from mode 1 (0.35 of it)
+        assert_eq!(gs[1], -1.0);
+        assert!((gs[0] + 0.2).abs() < 1e-9, "{gs:?}");
+    }
+
+    #[test]
+    fn sampling_draws_modes_by_weight_and_is_seeded() {
+        let means = t3(vec![0.0, 1.0, -1.0], (1, 3, 1));
+        let scales = t3(vec![0.0; 3], (1, 3, 1));
+        let logits = Tensor::from_vec(vec![0.7f64.ln(), 0.2f64.ln(), 0.1f64.ln()], (1, 3), &Device::Cpu).expect("l");
+        let draw = |seed| {
+            let mut rng = SplitMix64::new(seed);
+            (0..2000)
+                .map(|_| {
+                    choose_action(&means, &scales, &logits, 1e-4, ActionChoice::Sample, Some(&mut rng))
+                        .and_then(|t| Ok(t.flatten_all()?.to_vec1::<f64>()?[0]))
+                        .expect("sample")
+                })
+                .collect::<Vec<f64>>()
+        };
+        let a = draw(5);
+        assert_eq!(a, draw(5));
+        let share = |v: f64| a.iter().filter(|&&x| (x - v.tanh()).abs() < 1e-9).count() as f64 / a.len() as f64;
+        assert!((share(0.0) - 0.7).abs() < 0.04 && (share(1.0) - 0.2).abs() < 0.03 && (share(-1.0) - 0.1).abs() < 0.03);
+        assert!(choose_action(&means, &scales, &logits, 1e-4, ActionChoice::Sample, None).is_err());
+    }
 }

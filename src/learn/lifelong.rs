@@ -31,6 +31,7 @@ use super::checkpoint::{
 };
 use super::data::{cache_batch, samples, shuffle, Batch, Manifest, Sample, Source, TaskData};
 use super::ewc::Ewc;
+use super::gmm::ActionChoice;
 use super::policy::{Policy, SUBMODULES};
 use super::replay::ReplayBuffer;
 use super::rng::SplitMix64;
@@ -123,6 +124,10 @@ pub struct EvalConfig {
     pub report_episodes: usize,
     #[serde(default)]
     pub max_steps: Option<usize>,
+    /// How the evaluated policy reads its actions (`tools/dmpel-sim eval --action`);
+    /// None: the evaluator's default (the likeliest mode's mean).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub action: Option<ActionChoice>,
 }
 
 /// Everything a lifelong run is asked to do (stored in `run.json`).
@@ -160,6 +165,9 @@ pub struct LifelongConfig {
     pub seed: u64,
     #[serde(default)]
     pub eval: Option<EvalConfig>,
+    /// Overrides the pretrained policy's GMM std floor (`--min-std`), stored in every checkpoint.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub min_std: Option<f64>,
 }
 
 impl LifelongConfig {
@@ -186,6 +194,7 @@ impl LifelongConfig {
             tap_block: None,
             seed: 0,
             eval: None,
+            min_std: None,
         }
     }
 }
@@ -368,6 +377,9 @@ fn closed_loop(
     if let Some(m) = eval.max_steps {
         cmd.args(["--max-steps", &m.to_string()]);
     }
+    if let Some(a) = eval.action {
+        cmd.args(["--action", a.name()]);
+    }
     if record {
         cmd.arg("--record-coefficients");
     }
@@ -482,8 +494,11 @@ pub fn run(opts: &RunOptions, log: &dyn Fn(String)) -> anyhow::Result<PathBuf> {
     write_atomic(&run.join("run.json"), &serde_json::to_string_pretty(&runfile)?)?;
     let (encoder_sha, image_size, cache_dtype) = check_caches(&pretrained, &opts.manifest, cfg.tap_block)?;
     let ctx = Ctx { cfg, run, log, dev: Device::Cpu };
-    let (pc, base) = load_pretrained(&pretrained, &ctx.dev, cfg.tap_block)?;
-    let pcfg = pc.policy.clone();
+    let (_, mut base) = load_pretrained(&pretrained, &ctx.dev, cfg.tap_block)?;
+    if let Some(m) = cfg.min_std {
+        base.policy.cfg.min_std = m;
+    }
+    let pcfg = base.policy.cfg.clone();
     let t_load = Instant::now();
     let tasks = opts
         .manifest

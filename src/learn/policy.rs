@@ -28,7 +28,7 @@ use serde::{Deserialize, Serialize};
 use super::attention::BlockCausalAttention;
 use super::film::Film;
 use super::frozen::Lin;
-use super::gmm::{gmm_nll, mode_mean};
+use super::gmm::{choose_action, gmm_nll, ActionChoice, MIN_STD};
 use super::lora::{LoraConfig, LoraLinear};
 use super::normalize::{InputNorm, InputStats};
 use super::ops::{gelu, layer_norm};
@@ -81,10 +81,17 @@ pub struct PolicyConfig {
     /// experts on q and v, from cached tokens ([`super::tap`]). None: cached embeddings.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub tap_block: Option<usize>,
+    /// The floor added to the GMM's softplus std (`--min-std`; the release's 1e-4).
+    #[serde(default = "default_min_std")]
+    pub min_std: f64,
     /// Per-dimension statistics of the inputs, which the policy standardises with
     /// ([`super::normalize`]); None (checkpoints before issue 13): raw inputs.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub input_stats: Option<InputStats>,
+}
+
+fn default_min_std() -> f64 {
+    MIN_STD
 }
 
 impl PolicyConfig {
@@ -113,6 +120,7 @@ impl PolicyConfig {
             bias_experts: false,
             clip,
             tap_block: None,
+            min_std: MIN_STD,
             input_stats: None,
         }
     }
@@ -160,6 +168,7 @@ impl PolicyConfig {
             bias_experts: false,
             clip,
             tap_block: None,
+            min_std: MIN_STD,
             input_stats: None,
         }
     }
@@ -221,6 +230,8 @@ pub struct GmmOut {
     pub means: Tensor,
     pub scales: Tensor,
     pub logits: Tensor,
+    /// The policy's std floor.
+    pub min_std: f64,
 }
 
 impl GmmOut {
@@ -232,6 +243,7 @@ impl GmmOut {
             &self.scales.reshape((b * t, k, a))?,
             &self.logits.reshape((b * t, k))?,
             &actions.reshape((b * t, a))?,
+            self.min_std,
         )?;
         Ok((per, mask.reshape(b * t)?))
     }
@@ -248,11 +260,11 @@ impl GmmOut {
         Ok(((per * &m)?.sum_all()?.to_scalar::<f32>()? as f64, m.sum_all()?.to_scalar::<f32>()? as f64))
     }
 
-    /// The action of step `t` of every sample: the mean of its likeliest mode, (B, A).
-    pub fn action(&self, t: usize) -> Result<Tensor> {
-        let means = self.means.narrow(1, t, 1)?.squeeze(1)?;
-        let logits = self.logits.narrow(1, t, 1)?.squeeze(1)?;
-        mode_mean(&means, &logits)
+    /// The action of step `t` of every sample, (B, A), read by `choice` (`rng` draws
+    /// the modes of [`ActionChoice::Sample`]).
+    pub fn action(&self, t: usize, choice: ActionChoice, rng: Option<&mut SplitMix64>) -> Result<Tensor> {
+        let step = |x: &Tensor| x.narrow(1, t, 1)?.squeeze(1);
+        choose_action(&step(&self.means)?, &step(&self.scales)?, &step(&self.logits)?, self.min_std, choice, rng)
     }
 }
 
@@ -531,7 +543,7 @@ impl Policy {
         let means = o.narrow(D::Minus1, 0, k * a)?.reshape((b, t, k, a))?;
         let scales = o.narrow(D::Minus1, k * a, k * a)?.reshape((b, t, k, a))?;
         let logits = o.narrow(D::Minus1, 2 * k * a, k)?;
-        Ok(GmmOut { means, scales, logits })
+        Ok(GmmOut { means, scales, logits, min_std: cfg.min_std })
     }
 
     /// Every tensor of the policy by checkpoint name: base weights (from `base`), every

@@ -36,6 +36,8 @@ pub struct PretrainOptions {
     pub batch: usize,
     pub optim: OptimConfig,
     pub seed: u64,
+    /// The GMM's std floor (the release: 1e-4), stored in the policy configuration.
+    pub min_std: f64,
     pub out: PathBuf,
     pub overwrite: bool,
     pub device: Device,
@@ -59,6 +61,7 @@ pub fn pretrain(opts: &PretrainOptions, log: &dyn Fn(String)) -> anyhow::Result<
     }
     let dev = &opts.device;
     let mut cfg = preset(&opts.preset)?;
+    cfg.min_std = opts.min_std;
     let work = tempfile::tempdir()?;
     let tokenizer_path: PathBuf;
     let varmap = candle_nn::VarMap::new();

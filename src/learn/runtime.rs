@@ -4,8 +4,8 @@
 //! It keeps the last T steps, runs the frozen encoders on the raw frames with exactly the
 //! embedding cache's preprocessing (same flip, size and normalisation, and the cache's
 //! f16 rounding when the caches were f16), recomputes the router's coefficients every
-//! `t_syn` steps (reusing them in between), and returns the mean of the likeliest GMM mode
-//! of the newest step.
+//! `t_syn` steps (reusing them in between), and returns the newest step's action read from
+//! the GMM as [`RuntimeOptions::action`] says (default: the mean of the likeliest mode).
 //! Its inputs are raw; the policy standardises them with the checkpoint's statistics,
 //! exactly as in training ([`super::normalize`]).
 //!
@@ -19,8 +19,10 @@ use anyhow::{bail, Context};
 use candle_core::{Device, Tensor};
 
 use super::checkpoint::{load_lifelong, load_pretrained, Loaded, PolicyMeta, LIFELONG_FORMAT, POLICY_JSON};
+use super::gmm::ActionChoice;
 use super::lifelong::inference_coefficients;
 use super::policy::{Inputs, SUBMODULES};
+use super::rng::SplitMix64;
 use crate::embed::preprocess::{Flip, Preprocess};
 use crate::embed::Encoder;
 
@@ -31,12 +33,16 @@ pub struct RuntimeOptions {
     pub t_syn: usize,
     /// Evaluate with a different top-k than training.
     pub top_k: Option<usize>,
+    /// How the action is read from the GMM.
+    pub action: ActionChoice,
+    /// Seed of the draws of [`ActionChoice::Sample`] (one stream from `load`, across episodes).
+    pub seed: u64,
     pub device: Device,
 }
 
 impl Default for RuntimeOptions {
     fn default() -> Self {
-        RuntimeOptions { t_syn: 1, top_k: None, device: Device::Cpu }
+        RuntimeOptions { t_syn: 1, top_k: None, action: ActionChoice::Mode, seed: 0, device: Device::Cpu }
     }
 }
 
@@ -61,6 +67,7 @@ pub struct PolicyRuntime {
     coefficients: Option<Tensor>,
     /// The standardised router input of the last recomputation of the coefficients.
     router_input: Option<Tensor>,
+    rng: SplitMix64,
 }
 
 fn round_f16(v: &mut [f32]) {
@@ -111,7 +118,9 @@ impl PolicyRuntime {
         if opts.t_syn == 0 {
             bail!("t_syn must be at least 1");
         }
+        let rng = SplitMix64::new(opts.seed);
         Ok(PolicyRuntime {
+            rng,
             meta,
             loaded,
             encoder,
@@ -248,7 +257,7 @@ impl PolicyRuntime {
             self.router_input = Some(r);
         }
         let out = self.loaded.policy.forward(&inputs, self.coefficients.as_ref(), None)?;
-        let a: Vec<f32> = out.action(t - 1)?.flatten_all()?.to_vec1()?;
+        let a: Vec<f32> = out.action(t - 1, self.opts.action, Some(&mut self.rng))?.flatten_all()?.to_vec1()?;
         self.steps += 1;
         let mut action = [0f32; 7];
         if a.len() != 7 {

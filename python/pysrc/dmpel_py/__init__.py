@@ -1,6 +1,6 @@
 """The dmpel policy runtime (Rust) for Python: one `Policy` per checkpoint folder.
 
-    p = dmpel_py.Policy("runs/x/dmpel/task-01", t_syn=1, top_k=None)
+    p = dmpel_py.Policy("runs/x/dmpel/task-01", t_syn=1, top_k=None, action="mode", seed=0)
     p.reset(instruction, slot)            # at the start of every episode
     a = p.act(agentview, eye_in_hand, joint, gripper)   # (7,) float32
 
@@ -9,13 +9,23 @@ obs["agentview_image"] and obs["robot0_eye_in_hand_image"] (the orientation
 the demos store); joint = obs["robot0_joint_pos"] (7 values), gripper =
 obs["robot0_gripper_qpos"] (2 values).  Errors of the runtime arrive as
 RuntimeError with the Rust message; bad argument shapes as ValueError.
+
+action says how the 7-d action is read from the policy's Gaussian mixture:
+  "mode"          the mean of the likeliest mode (the paper's inference; default)
+  "sample"        a mode drawn by the mixture weights (seeded by `seed`, one stream
+                  per Policy across its episodes), its mean: the release's sampling
+  "gripper-sign"  the gripper at exactly -1/+1 by the sign holding most of the
+                  mixture's probability mass, the arm from the mode contributing most
+                  of that sign's mass
 """
 
 import numpy as np
 
 from . import _native
 
-__all__ = ["Policy"]
+__all__ = ["Policy", "ACTIONS"]
+
+ACTIONS = ("mode", "sample", "gripper-sign")
 
 
 def _image(x, name):
@@ -37,8 +47,17 @@ def _vector(x, n, name):
 class Policy:
     """A loaded checkpoint (policy.safetensors + policy.json) with its episode state."""
 
-    def __init__(self, checkpoint_dir, t_syn=1, top_k=None):
-        self._p = _native.Policy(str(checkpoint_dir), int(t_syn), None if top_k is None else int(top_k))
+    def __init__(self, checkpoint_dir, t_syn=1, top_k=None, action="mode", seed=0):
+        if action not in ACTIONS:
+            raise ValueError(f"action must be one of {ACTIONS} (got {action!r})")
+        self._p = _native.Policy(
+            str(checkpoint_dir), int(t_syn), None if top_k is None else int(top_k), str(action), int(seed)
+        )
+
+    @property
+    def action(self):
+        """How actions are read from the mixture: "mode", "sample" or "gripper-sign"."""
+        return self._p.action
 
     def reset(self, instruction, slot):
         """Start an episode: the task instruction (the text the demos recorded) and the lifelong slot."""

@@ -10,6 +10,7 @@ use std::process::ExitCode;
 use anyhow::Context;
 use clap::{Args, Parser, Subcommand};
 use dmpel::learn::data::Manifest;
+use dmpel::learn::gmm::ActionChoice;
 use dmpel::learn::lifelong::{self, EvalConfig, LifelongConfig, Method, RouterGrowth, RunOptions, Selection};
 use dmpel::learn::pretrain::{self, PretrainOptions};
 use dmpel::learn::schedule::Schedule;
@@ -110,6 +111,10 @@ struct PretrainArgs {
     clip_weights: Option<PathBuf>,
     #[arg(long, default_value_t = 20)]
     epochs: usize,
+    /// Floor added to the GMM's softplus std (the release: 1e-4); larger keeps constant
+    /// action dimensions from winning the loss as near-delta modes
+    #[arg(long, default_value_t = dmpel::learn::gmm::MIN_STD)]
+    min_std: f64,
     #[command(flatten)]
     optim: OptimArgs,
     /// Output checkpoint folder
@@ -180,6 +185,13 @@ struct LifelongArgs {
     report_episodes: usize,
     #[arg(long)]
     max_steps: Option<usize>,
+    /// How the evaluator's policy reads actions (passed as `eval --action`); default: the
+    /// evaluator's own (the likeliest mode's mean)
+    #[arg(long, value_enum)]
+    eval_action: Option<ActionChoice>,
+    /// Override the pretrained policy's GMM std floor (stored in every checkpoint)
+    #[arg(long)]
+    min_std: Option<f64>,
     /// Run directory
     #[arg(short, long)]
     out: PathBuf,
@@ -213,7 +225,16 @@ fn log(msg: String) {
     eprintln!("{msg}");
 }
 
+fn check_min_std(v: f64) -> anyhow::Result<f64> {
+    if v.is_finite() && v > 0.0 {
+        Ok(v)
+    } else {
+        Err(UsageError(format!("--min-std {v}: must be a positive number")).into())
+    }
+}
+
 fn pretrain_cmd(a: PretrainArgs) -> anyhow::Result<PathBuf> {
+    check_min_std(a.min_std)?;
     let opts = PretrainOptions {
         manifest: a.data.manifest(false)?,
         preset: a.preset,
@@ -222,6 +243,7 @@ fn pretrain_cmd(a: PretrainArgs) -> anyhow::Result<PathBuf> {
         batch: a.optim.batch,
         optim: a.optim.config()?,
         seed: a.optim.seed,
+        min_std: a.min_std,
         out: a.out,
         overwrite: a.overwrite,
         device: candle_core::Device::Cpu,
@@ -249,6 +271,7 @@ fn lifelong_cmd(a: LifelongArgs) -> anyhow::Result<PathBuf> {
     c.tap_block = a.tap_block;
     c.prune_threshold = a.prune_threshold;
     c.prune_every = a.prune_every;
+    c.min_std = a.min_std.map(check_min_std).transpose()?;
     let manifest = a.data.manifest(true)?;
     if a.selection == Selection::ClosedLoop && a.sim.is_none() {
         return Err(UsageError("--selection closed-loop needs --sim (the evaluator, tools/dmpel-sim)".into()).into());
@@ -261,6 +284,7 @@ fn lifelong_cmd(a: LifelongArgs) -> anyhow::Result<PathBuf> {
             selection_episodes: a.selection_episodes,
             report_episodes: a.report_episodes,
             max_steps: a.max_steps,
+            action: a.eval_action,
         }),
         None => None,
     };
