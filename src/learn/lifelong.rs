@@ -36,7 +36,7 @@ use super::policy::{Policy, SUBMODULES};
 use super::replay::ReplayBuffer;
 use super::rng::SplitMix64;
 use super::router::{top_k_sizes, Router, RouterConfig};
-use super::train::{OptimConfig, Trainer};
+use super::train::{GradStats, OptimConfig, Trainer};
 use crate::embed::cache::check_cache;
 use crate::embed::{locate, Encoder, StoreDType};
 
@@ -253,6 +253,9 @@ pub struct TaskState {
     pub slot: usize,
     pub epochs: usize,
     pub losses: Vec<f64>,
+    /// Gradient norms before clipping, per epoch, and how often clipping fired.
+    #[serde(default)]
+    pub grad_norms: Vec<GradStats>,
     pub evaluated_epochs: Vec<usize>,
     /// Selection score per evaluated epoch: success (closed loop) or held-out NLL.
     pub scores: Vec<f64>,
@@ -726,7 +729,14 @@ fn learn_task(
         }
         let mean = sum / per_epoch.max(1) as f64;
         ts.losses.push(mean);
-        log(format!("  epoch {epoch}/{} loss {mean:.4} ({:.1}s)", cfg.epochs, te.elapsed().as_secs_f64()));
+        let gs = trainer.take_grad_stats();
+        log(format!(
+            "  epoch {epoch}/{} loss {mean:.4} ({:.1}s); {}",
+            cfg.epochs,
+            te.elapsed().as_secs_f64(),
+            gs.summary()
+        ));
+        ts.grad_norms.push(gs);
         if epoch % cfg.eval_every.max(1) == 0 || last {
             let score = match cfg.selection {
                 Selection::ClosedLoop => {
@@ -1003,7 +1013,9 @@ fn multitask(ctx: &Ctx, all: &[TaskData], mut st: Loaded, meta: &mut PolicyMeta)
             trainer.step(&loss)?;
         }
         ts.losses.push(sum / per_epoch as f64);
-        log(format!("  epoch {epoch}/{} loss {:.4}", cfg.epochs, sum / per_epoch as f64));
+        let gs = trainer.take_grad_stats();
+        log(format!("  epoch {epoch}/{} loss {:.4}; {}", cfg.epochs, sum / per_epoch as f64, gs.summary()));
+        ts.grad_norms.push(gs);
         // selection, as for the lifelong methods: every `eval_every` epochs, the mean over
         // all tasks (selection set, or held-out NLL), the earliest best kept
         if epoch % cfg.eval_every.max(1) == 0 || epoch == cfg.epochs {
@@ -1084,6 +1096,7 @@ fn write_results(ctx: &Ctx, all: &[TaskData], manifest: &Manifest) -> anyhow::Re
                    "total": states.last().map(|s| s.total).unwrap_or(0)},
         "wall_s": states.iter().map(|s| (format!("task-{:02}", s.slot), s.wall_s)).collect::<HashMap<_, _>>(),
         "losses": states.iter().map(|s| s.losses.clone()).collect::<Vec<_>>(),
+        "grad_norm": states.iter().map(|s| s.grad_norms.clone()).collect::<Vec<_>>(),
     });
     {
         let chosen: Vec<usize> =

@@ -155,6 +155,7 @@ pub fn pretrain(opts: &PretrainOptions, log: &dyn Fn(String)) -> anyhow::Result<
     let mut rng = SplitMix64::new(opts.seed ^ 0x5052_4554);
     let mut drop_rng = SplitMix64::new(opts.seed ^ 0x4452_4f50);
     let mut losses = Vec::new();
+    let mut grad_norms = Vec::new();
     for epoch in 1..=opts.epochs {
         let te = Instant::now();
         shuffle(&mut all, &mut rng);
@@ -179,7 +180,14 @@ pub fn pretrain(opts: &PretrainOptions, log: &dyn Fn(String)) -> anyhow::Result<
         }
         let mean = sum / per_epoch as f64;
         losses.push(mean);
-        log(format!("pretrain: epoch {epoch}/{} loss {mean:.4} ({:.1}s)", opts.epochs, te.elapsed().as_secs_f64()));
+        let gs = trainer.take_grad_stats();
+        log(format!(
+            "pretrain: epoch {epoch}/{} loss {mean:.4} ({:.1}s); {}",
+            opts.epochs,
+            te.elapsed().as_secs_f64(),
+            gs.summary()
+        ));
+        grad_norms.push(gs);
     }
     // the embeddings' statistics with the final encoders, folded into the layers reading them
     let t_stats = Instant::now();
@@ -203,7 +211,7 @@ pub fn pretrain(opts: &PretrainOptions, log: &dyn Fn(String)) -> anyhow::Result<
     };
     let tensors = varmap_tensors(&varmap)?;
     save_pretrained(&opts.out, &pcfg, &tensors, &tokenizer_path)?;
-    let state = serde_json::json!({"epochs": opts.epochs, "losses": losses, "seed": opts.seed,
+    let state = serde_json::json!({"epochs": opts.epochs, "losses": losses, "grad_norm": grad_norms, "seed": opts.seed,
         "optim": opts.optim, "batch": opts.batch, "wall_s": t0.elapsed().as_secs_f64()});
     std::fs::write(opts.out.join("state.json"), serde_json::to_string_pretty(&state)?)?;
     Ok(opts.out.clone())

@@ -1,6 +1,9 @@
 //! The optimisation step shared by every training stage: AdamW (decoupled weight
 //! decay), a learning-rate schedule and gradient clipping by global norm
 //! ([`super::schedule`]). A step whose gradient norm is not finite is skipped.
+//!
+//! The trainer also counts, between two [`Trainer::take_grad_stats`] calls (an epoch),
+//! the gradient norms before clipping and how often clipping fired.
 
 use candle_core::{Tensor, Var};
 use candle_nn::{AdamW, Optimizer, ParamsAdamW};
@@ -25,6 +28,30 @@ impl Default for OptimConfig {
     }
 }
 
+/// Gradient norms (before clipping) of the steps of one epoch.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct GradStats {
+    pub steps: usize,
+    /// Mean and largest norm over the steps with a finite norm.
+    pub mean: f64,
+    pub max: f64,
+    /// Steps whose norm exceeded the clip (scaled down).
+    pub clipped: usize,
+    /// Steps skipped for a non-finite norm.
+    pub skipped: usize,
+}
+
+impl GradStats {
+    /// `grad norm mean 3.2 max 41.0, clipped 2/120 steps` (and the skipped steps, if any).
+    pub fn summary(&self) -> String {
+        let skipped = if self.skipped > 0 { format!(", {} skipped (not finite)", self.skipped) } else { String::new() };
+        format!(
+            "grad norm mean {:.3} max {:.3}, clipped {}/{} steps{skipped}",
+            self.mean, self.max, self.clipped, self.steps
+        )
+    }
+}
+
 /// AdamW over a fixed set of vars with a schedule and clipping.
 pub struct Trainer {
     opt: AdamW,
@@ -32,6 +59,7 @@ pub struct Trainer {
     cfg: OptimConfig,
     step: usize,
     total: usize,
+    epoch: GradStats,
 }
 
 impl Trainer {
@@ -44,7 +72,7 @@ impl Trainer {
             weight_decay: cfg.weight_decay,
         };
         let opt = AdamW::new(vars.clone(), params)?;
-        Ok(Trainer { opt, vars, cfg, step: 0, total: total_steps })
+        Ok(Trainer { opt, vars, cfg, step: 0, total: total_steps, epoch: GradStats::default() })
     }
 
     pub fn parameters(&self) -> usize {
@@ -57,10 +85,48 @@ impl Trainer {
         let norm = clip_grad_norm(&mut grads, &self.vars, self.cfg.clip)
             .map_err(|e| candle_core::Error::Msg(e.to_string()))?;
         self.opt.set_learning_rate(self.cfg.schedule.lr_at(self.step, self.total, self.cfg.lr));
+        let e = &mut self.epoch;
+        e.steps += 1;
         if norm.is_finite() {
             self.opt.step(&grads)?;
+            let n = (e.steps - e.skipped) as f64;
+            e.mean += (norm - e.mean) / n;
+            e.max = e.max.max(norm);
+            e.clipped += usize::from(norm > self.cfg.clip);
+        } else {
+            e.skipped += 1;
         }
         self.step += 1;
         Ok(norm)
+    }
+
+    /// The gradient statistics since the last call (an epoch), and a fresh count.
+    pub fn take_grad_stats(&mut self) -> GradStats {
+        std::mem::take(&mut self.epoch)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use candle_core::Device;
+
+    #[test]
+    fn grad_stats_count_norms_and_clipping() {
+        let v = Var::from_tensor(&Tensor::new(&[0f32], &Device::Cpu).expect("t")).expect("v");
+        let cfg = OptimConfig { clip: 5.0, weight_decay: 0.0, ..Default::default() };
+        let mut tr = Trainer::new(vec![v.clone()], cfg, 10).expect("trainer");
+        // loss = g·v: gradient norm |g|
+        for g in [3.0f64, 10.0, -8.0] {
+            let n = tr.step(&(v.as_tensor() * g).expect("loss").sum_all().expect("sum")).expect("step");
+            assert!((n - g.abs()).abs() < 1e-6);
+        }
+        let s = tr.take_grad_stats();
+        assert_eq!((s.steps, s.clipped, s.skipped), (3, 2, 0));
+        assert!((s.mean - 7.0).abs() < 1e-6 && (s.max - 10.0).abs() < 1e-6, "{s:?}");
+        assert_eq!(s.summary(), "grad norm mean 7.000 max 10.000, clipped 2/3 steps");
+        assert_eq!(tr.take_grad_stats(), GradStats::default());
+        tr.step(&(v.as_tensor() * f64::NAN).expect("loss").sum_all().expect("sum")).expect("step");
+        assert_eq!(tr.take_grad_stats().skipped, 1);
     }
 }
