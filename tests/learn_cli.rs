@@ -407,6 +407,10 @@ fn pruning_removes_exactly_the_under_activated_experts() {
     assert_eq!(res["experts"][2][0].as_u64().expect("n") as usize, sizes[0]);
 }
 
+fn read_json(p: &Path) -> serde_json::Value {
+    serde_json::from_str(&std::fs::read_to_string(p).expect("read")).expect("json")
+}
+
 fn max_diff(a: &[f32], b: &[f32]) -> f32 {
     assert_eq!(a.len(), b.len());
     a.iter().zip(b).map(|(x, y)| (x - y).abs()).fold(0f32, f32::max)
@@ -503,4 +507,48 @@ fn runtime_on_raw_frames_matches_the_training_path_on_caches() {
         assert!(g[6] == 1.0 || g[6] == -1.0, "gripper {}", g[6]);
         assert_eq!(act(&mut a1, s), act(&mut a2, s), "same seed, same draws");
     }
+}
+
+#[test]
+fn probe_scores_held_out_demos_and_names_missing_targets() {
+    let st = setup();
+    let out = st.root.join("probe").join("alternate.json");
+    let o = learn(&["probe", "--manifest", s(&st.manifest), "--target", "obs/ee_ori", "-o", s(&out)]);
+    ok(&o, "probe");
+    let stdout = common::stdout(&o);
+    assert!(stdout.contains("obs/ee_pos[2]") && stdout.contains("obs/ee_ori[0]"), "{stdout}");
+    assert_eq!(stdout.trim().lines().last(), Some(s(&out)));
+    let v = read_json(&out);
+    assert_eq!(v["format"], "dmpel.probe");
+    assert_eq!(v["feature_dim"], 128);
+    let keys: Vec<&str> =
+        v["targets"].as_array().expect("targets").iter().map(|t| t["key"].as_str().expect("k")).collect();
+    assert_eq!(keys, ["obs/ee_pos", "obs/gripper_states", "obs/ee_ori"]);
+    assert_eq!(v["targets"][1]["r2"].as_array().expect("r2").len(), 2);
+    // demos 0 and 2 of each file train, demo 1 is held out
+    assert_eq!((v["train"]["episodes"].as_u64(), v["test"]["episodes"].as_u64()), (Some(6), Some(3)));
+    assert_eq!(v["test"]["steps"], 3 * 17);
+    // a second folder as the held-out set
+    let out2 = st.root.join("probe").join("folder.json");
+    let heldout = st.root.join("prepared");
+    let caches = st.root.join("caches");
+    let o = learn(&[
+        "probe",
+        "--manifest",
+        s(&st.manifest),
+        "--heldout",
+        s(&heldout),
+        "--heldout-caches",
+        s(&caches),
+        "-o",
+        s(&out2),
+    ]);
+    ok(&o, "probe --heldout DIR");
+    let v = read_json(&out2);
+    assert_eq!((v["train"]["episodes"].as_u64(), v["test"]["episodes"].as_u64()), (Some(9), Some(9)));
+    assert_eq!(v["heldout"], "files");
+    // a key the files lack is named
+    let o = learn(&["probe", "--manifest", s(&st.manifest), "--target", "obs/object_poses", "-o", s(&out)]);
+    assert!(!o.status.success());
+    assert!(common::stderr(&o).contains("obs/object_poses"), "{}", common::stderr(&o));
 }

@@ -37,6 +37,7 @@
 //! | [`lifelong`] | `dmpel-learn lifelong`: DMPEL and the baselines, selection, replay, run directories, `--resume` |
 //! | [`tap`] | the tap path: image-tower blocks N..L−1 with experts on q and v, from cached block inputs |
 //! | [`runtime`] | the policy acting step by step in the simulator (behind the Python module) |
+//! | [`probe`] | `dmpel-learn probe`: ridge regression from cached image embeddings to low-dim state keys, R² on held-out demos |
 
 pub mod attention;
 pub mod checkpoint;
@@ -52,6 +53,7 @@ pub mod normalize;
 pub mod ops;
 pub mod policy;
 pub mod pretrain;
+pub mod probe;
 pub mod replay;
 pub mod rng;
 pub mod router;

@@ -1,4 +1,5 @@
-//! `dmpel-learn`: pretraining, lifelong learning (DMPEL and baselines) and run reports.
+//! `dmpel-learn`: pretraining, lifelong learning (DMPEL and baselines), run reports, and
+//! the ridge probe of frozen embeddings.
 //!
 //! A thin main over `dmpel::learn`: parse, build the options, run, and map the outcome
 //! to an exit code (0 ok, 1 error, 2 bad arguments). Progress goes to stderr; the last
@@ -13,6 +14,7 @@ use dmpel::learn::data::Manifest;
 use dmpel::learn::gmm::ActionChoice;
 use dmpel::learn::lifelong::{self, EvalConfig, LifelongConfig, Method, RouterGrowth, RunOptions, Selection};
 use dmpel::learn::pretrain::{self, PretrainOptions};
+use dmpel::learn::probe::{self, Heldout, ProbeFile, ProbeOptions, DEFAULT_TARGETS};
 use dmpel::learn::schedule::Schedule;
 use dmpel::learn::train::OptimConfig;
 
@@ -31,6 +33,8 @@ enum Command {
     Lifelong(LifelongArgs),
     /// Write the report (Markdown + SVG plots) of finished runs
     Report(ReportArgs),
+    /// Ridge probe: cached image embeddings → low-dim state keys, R² on held-out demos
+    Probe(ProbeArgs),
 }
 
 /// Which tasks: a manifest, or the simulator's demo report plus the prepared folder.
@@ -217,6 +221,31 @@ struct ReportArgs {
     out: PathBuf,
 }
 
+#[derive(Args)]
+struct ProbeArgs {
+    #[command(flatten)]
+    data: DataArgs,
+    /// Held-out demos: `alternate` (odd-numbered demos of every file) or a folder of
+    /// prepared files whose caches are in --heldout-caches
+    #[arg(long, default_value = "alternate")]
+    heldout: String,
+    /// Folder of the held-out files' caches (default: the --heldout folder)
+    #[arg(long)]
+    heldout_caches: Option<PathBuf>,
+    /// A low-dim key to probe besides obs/ee_pos and obs/gripper_states (repeatable), e.g. obs/object_poses
+    #[arg(long = "target")]
+    targets: Vec<String>,
+    /// Camera embeddings used as features (default: obs/agentview_rgb and obs/eye_in_hand_rgb)
+    #[arg(long = "camera")]
+    cameras: Vec<String>,
+    /// Ridge penalty per training sample on standardised features (λ = ridge·n)
+    #[arg(long, default_value_t = 1e-3)]
+    ridge: f64,
+    /// Output JSON
+    #[arg(short, long)]
+    out: PathBuf,
+}
+
 #[derive(Debug, thiserror::Error)]
 #[error("{0}")]
 struct UsageError(String);
@@ -300,6 +329,61 @@ fn lifelong_cmd(a: LifelongArgs) -> anyhow::Result<PathBuf> {
     lifelong::run(&opts, &log)
 }
 
+fn probe_files(m: &Manifest) -> anyhow::Result<Vec<ProbeFile>> {
+    m.tasks
+        .iter()
+        .map(|t| {
+            let cache = t.cache.clone().with_context(|| format!("task {}: no embedding cache", t.name))?;
+            Ok(ProbeFile { prepared: t.prepared.clone(), cache })
+        })
+        .collect()
+}
+
+fn probe_cmd(a: ProbeArgs) -> anyhow::Result<PathBuf> {
+    let train = probe_files(&a.data.manifest(true)?)?;
+    let heldout = if a.heldout == "alternate" {
+        if a.heldout_caches.is_some() {
+            return Err(UsageError("--heldout-caches goes with --heldout DIR".into()).into());
+        }
+        Heldout::Alternate
+    } else {
+        let dir = PathBuf::from(&a.heldout);
+        let caches = a.heldout_caches.clone().unwrap_or_else(|| dir.clone());
+        let mut files: Vec<PathBuf> = std::fs::read_dir(&dir)
+            .with_context(|| format!("--heldout {}: neither `alternate` nor a readable folder", dir.display()))?
+            .filter_map(|e| e.ok().map(|e| e.path()))
+            .filter(|p| {
+                let n = p.file_name().and_then(|n| n.to_str()).unwrap_or("");
+                n.ends_with(".mcap") && !n.ends_with(".clip.mcap")
+            })
+            .collect();
+        files.sort();
+        if files.is_empty() {
+            return Err(UsageError(format!("--heldout {}: no prepared .mcap files there", dir.display())).into());
+        }
+        let files = files
+            .into_iter()
+            .map(|p| ProbeFile { cache: caches.join(dmpel::embed::cache::cache_name(&p)), prepared: p })
+            .collect();
+        Heldout::Files(files)
+    };
+    let mut targets: Vec<String> = DEFAULT_TARGETS.iter().map(|s| s.to_string()).collect();
+    for t in a.targets {
+        if !targets.contains(&t) {
+            targets.push(t);
+        }
+    }
+    let cameras = if a.cameras.is_empty() {
+        dmpel::learn::pretrain::CAMERAS.iter().map(|s| s.to_string()).collect()
+    } else {
+        a.cameras
+    };
+    let opts = ProbeOptions { train, heldout, cameras, targets, ridge: a.ridge, out: a.out };
+    let report = probe::probe(&opts)?;
+    print!("{}", report.table());
+    Ok(opts.out)
+}
+
 fn report_cmd(a: ReportArgs) -> anyhow::Result<PathBuf> {
     Ok(dmpel::report::write_report(&a.runs, a.stages.as_deref(), &a.out)?)
 }
@@ -316,6 +400,7 @@ fn main() -> ExitCode {
         Command::Pretrain(a) => pretrain_cmd(a),
         Command::Lifelong(a) => lifelong_cmd(a),
         Command::Report(a) => report_cmd(a),
+        Command::Probe(a) => probe_cmd(a),
     };
     match out {
         Ok(p) => {
