@@ -509,6 +509,68 @@ fn runtime_on_raw_frames_matches_the_training_path_on_caches() {
     }
 }
 
+/// The replay buffer and the activation figures hold the KEPT checkpoint's router
+/// coefficients, also when selection keeps an earlier epoch than the last.
+#[test]
+fn replay_holds_the_kept_checkpoints_coefficients() {
+    let st = setup();
+    let run = st.root.join("run-kept");
+    let o = learn(&[
+        "lifelong",
+        "--manifest",
+        s(&st.manifest),
+        "--pretrained",
+        s(&st.pretrained),
+        "--epochs",
+        "4",
+        "--eval-every",
+        "1",
+        "--lr",
+        "3e-3",
+        "--batch",
+        "8",
+        "--replay-ratio",
+        "1",
+        "--replay-epochs",
+        "0",
+        "--min-std",
+        "0.02",
+        "-o",
+        s(&run),
+    ]);
+    ok(&o, "lifelong");
+    let mut earlier = 0;
+    for k in 0..3 {
+        let dir = run.join(format!("task-{k:02}"));
+        let state = read_json(&dir.join("state.json"));
+        earlier += usize::from(state["chosen_epoch"].as_u64().expect("chosen") < 4);
+        assert_eq!(state["grad_norms"].as_array().expect("grad norms").len(), 4);
+        // without coefficient replay the saved router is the kept one
+        let (meta, loaded) = load_lifelong(&dir, &Device::Cpu).expect("load");
+        assert_eq!(meta.policy.min_std, 0.02, "--min-std is stored in the checkpoint");
+        let b = ReplayBuffer::read(dir.join("replay.mcap")).expect("replay");
+        let (r, c) = b.tensors(meta.experts, &Device::Cpu).expect("tensors");
+        let pred = loaded.router.expect("router").forward(&r, None).expect("router");
+        let (pred, c): (Vec<Vec<f32>>, Vec<Vec<f32>>) = (pred.to_vec2().expect("p"), c.to_vec2().expect("c"));
+        let worst = pred.iter().zip(&c).map(|(p, q)| max_diff(p, q)).fold(0f32, f32::max);
+        assert!(worst < 2e-2, "task {k}: stored coefficients differ from the kept router's by {worst}");
+        // the activation figure is the mean of those coefficients per sub-module and expert
+        let act = state["activation"].as_array().expect("activation");
+        let d = meta.experts;
+        for (g, row) in act.iter().enumerate() {
+            for (j, v) in row.as_array().expect("row").iter().enumerate() {
+                let mean = c.iter().map(|ci| ci[g * d + j] as f64).sum::<f64>() / c.len() as f64;
+                assert!((v.as_f64().expect("number") - mean).abs() < 1e-2, "task {k} activation[{g}][{j}]");
+            }
+        }
+    }
+    assert!(earlier > 0, "no task kept an earlier epoch: the test does not test the selection case (retune --lr)");
+    let res = read_json(&run.join("results.json"));
+    let gn = res["grad_norm"].as_array().expect("grad_norm in results.json");
+    assert_eq!(gn.len(), 3);
+    assert!(gn[0][0]["steps"].as_u64().expect("steps") > 0 && gn[0][0]["max"].as_f64().expect("max") > 0.0);
+}
+
 #[test]
 fn probe_scores_held_out_demos_and_names_missing_targets() {
     let st = setup();

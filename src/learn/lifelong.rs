@@ -149,7 +149,7 @@ pub struct LifelongConfig {
     /// Pruning (METHOD.md §5.5): drop experts whose accumulated coefficient is at most
     /// this (ξ), every `prune_every` tasks. The accumulated coefficient is a SUM over the
     /// tasks since the last pruning of the expert's per-sample MEAN coefficient on that
-    /// task's data (last epoch). None: no pruning (the release).
+    /// task's training windows (the kept router). None: no pruning (the release).
     #[serde(default)]
     pub prune_threshold: Option<f64>,
     #[serde(default = "one")]
@@ -269,7 +269,8 @@ pub struct TaskState {
     pub replay_bytes: usize,
     pub er_bytes: usize,
     pub replay_loss: Vec<f64>,
-    /// Mean coefficient per sub-module and expert on this task's data in the last epoch.
+    /// Mean coefficient per sub-module and expert on this task's training windows under the KEPT
+    /// checkpoint's router (the chosen epoch, before coefficient replay).
     pub activation: Vec<Vec<f64>>,
     /// Experts per sub-module after this task (after pruning).
     #[serde(default)]
@@ -699,27 +700,12 @@ fn learn_task(
                 }
             }
             let b = cache_batch(&refs, &picks, &slots, &st.policy.cfg, dev)?;
-            let (c, clean) = coefficients(method, st.router.as_ref(), &b, d, Some(&mut drop_rng))?;
+            let (c, _) = coefficients(method, st.router.as_ref(), &b, d, Some(&mut drop_rng))?;
             let out = st.policy.forward(&b.inputs, c.as_ref(), Some(&mut drop_rng))?;
             let mut loss = out.nll(&b.actions, &b.mask)?;
             sum += loss.to_scalar::<f32>()? as f64;
             if method == Method::Ewc && ewc.is_active() {
                 loss = (loss + ewc.penalty(&trained_base)?)?;
-            }
-            if last {
-                if let Some(clean) = &clean {
-                    let r: Vec<Vec<f32>> = b.router_input.to_vec2()?;
-                    let cv: Vec<Vec<f32>> = clean.to_vec2()?;
-                    for (ri, ci) in r.iter().zip(&cv) {
-                        for (acc, x) in c_total.iter_mut().zip(ci) {
-                            *acc += *x as f64;
-                        }
-                        c_count += 1;
-                        if replay_rng.uniform() < cfg.replay_ratio {
-                            new_replay.push_sized(slot as u32, ri, ci, &sizes)?;
-                        }
-                    }
-                }
             }
             if method == Method::Ewc && last {
                 let grads = out.nll(&b.actions, &b.mask)?.backward()?;
@@ -795,6 +781,26 @@ fn learn_task(
         st = l;
         st.policy.set_base_trainable(method.base_groups());
         log(format!("  chose epoch {chosen}"));
+    }
+    // 4b. DMPEL: the replay samples and the activations come from the KEPT router (the
+    // chosen epoch's, before replay), clean (no dropout), over this task's training windows
+    if method == Method::Dmpel {
+        let router = st.router.as_ref().context("router")?;
+        for chunk in train.chunks(cfg.batch) {
+            let b = cache_batch(&refs, chunk, &slots, &st.policy.cfg, dev)?;
+            let clean = router.forward(&b.router_input, None)?; // (B, M·D), top-k
+            let r: Vec<Vec<f32>> = b.router_input.to_vec2()?;
+            let cv: Vec<Vec<f32>> = clean.to_vec2()?;
+            for (ri, ci) in r.iter().zip(&cv) {
+                for (acc, x) in c_total.iter_mut().zip(ci) {
+                    *acc += *x as f64;
+                }
+                c_count += 1;
+                if replay_rng.uniform() < cfg.replay_ratio {
+                    new_replay.push_sized(slot as u32, ri, ci, &sizes)?;
+                }
+            }
+        }
     }
     // freeze this task's expert (SeqFT-LoRA's is thawed again at the next task)
     for (_, l) in st.policy.lora_layers_mut() {

@@ -156,7 +156,7 @@ struct LifelongArgs {
     router_growth: RouterGrowth,
     #[arg(long, default_value_t = 0.15)]
     router_dropout: f64,
-    /// Fraction of the last epoch's (r, c) pairs stored for coefficient replay
+    /// Fraction of the task's training windows whose (r, c) pair, under the kept router, is stored for coefficient replay
     #[arg(long, default_value_t = 0.05)]
     replay_ratio: f64,
     #[arg(long, default_value_t = 10)]
