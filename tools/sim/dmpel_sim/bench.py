@@ -20,17 +20,17 @@ import numpy as np
 
 from . import env as E
 from .errors import SimError
-from .render_meshes import DEFAULT_MAX_FACES, RenderMeshes, Store, compiling_with
+from .render_meshes import DEFAULT_MAX_FACES, DEFAULT_MIN_KEEP, RenderMeshes, Store, compiling_with
 
 
-def _build(task, kind, max_faces):
+def _build(task, kind, budget):
     np.random.seed(0)
     if kind is RenderMeshes.ORIGINAL:
         env, _, _ = E.make_env(task, cameras=True, render_meshes=RenderMeshes.ORIGINAL)
     else:
         # make_env takes the default budget; other budgets come through their own store
         E._libero()
-        with compiling_with(RenderMeshes.SIMPLIFIED, Store(max_faces)):
+        with compiling_with(RenderMeshes.SIMPLIFIED, Store(*budget)):
             from libero.libero.envs import TASK_MAPPING
 
             info = E.problem_info(task)
@@ -101,7 +101,7 @@ def _render(env, states):
 
 def bench_task(task, budgets, steps, rounds):
     variants = [("original", RenderMeshes.ORIGINAL, None)] + [
-        (f"simplified {b}", RenderMeshes.SIMPLIFIED, b) for b in budgets
+        (f"simplified {b[0]}/{b[1]:g}", RenderMeshes.SIMPLIFIED, b) for b in budgets
     ]
     envs = {name: _build(task, kind, b) for name, kind, b in variants}
     init, res = _expert_run(envs["original"], task)
@@ -127,7 +127,8 @@ def bench_task(task, budgets, steps, rounds):
         diff = np.abs(images[name].astype(np.float64) - ref).mean(axis=(0, 2, 3, 4))  # per camera
         out.append({
             "variant": name,
-            "max_faces": b,
+            "max_faces": b[0] if b else None,
+            "min_keep": b[1] if b else None,
             "faces_drawn": drawn_faces(envs[name]),
             "physics_ms": 1000 * statistics.median(rows[name]["physics"]),
             "step_ms": 1000 * statistics.median(rows[name]["step"]),
@@ -147,10 +148,10 @@ def bench_task(task, budgets, steps, rounds):
 
 def format_rows(rep):
     lines = [f"{rep['suite']}[{rep['task']}] {rep['name']}: {rep['steps']} steps x {rep['rounds']} rounds"]
-    lines.append(f"{'variant':>18} {'faces':>8} {'physics':>8} {'step+cams':>9} {'render':>7} {'ratio':>6} "
+    lines.append(f"{'variant':>22} {'faces':>8} {'physics':>8} {'step+cams':>9} {'render':>7} {'ratio':>6} "
                  f"{'px agent':>8} {'px eye':>7}  physics identical")
     for r in rep["rows"]:
-        lines.append(f"{r['variant']:>18} {r['faces_drawn']:8d} {r['physics_ms']:8.1f} {r['step_ms']:9.1f} "
+        lines.append(f"{r['variant']:>22} {r['faces_drawn']:8d} {r['physics_ms']:8.1f} {r['step_ms']:9.1f} "
                      f"{r['render_ms']:7.1f} {r['step_ratio']:6.2f} {r['pixel_diff_agentview']:8.2f} "
                      f"{r['pixel_diff_eye_in_hand']:7.2f}  {r['physics_identical']}")
     return "\n".join(lines)
@@ -168,7 +169,9 @@ def side_by_side(images, names, path):
         raise SimError(f"could not write {path}")
 
 
-def bench_render(specs, budgets=(DEFAULT_MAX_FACES,), steps=60, rounds=3, out=None, image=None):
+def bench_render(specs, budgets=((DEFAULT_MAX_FACES, DEFAULT_MIN_KEEP),), steps=60, rounds=3, out=None,
+                 image=None):
+    """budgets: (max_faces, min_keep) pairs."""
     import os
 
     os.environ.setdefault("LP_NUM_THREADS", "1")
@@ -179,7 +182,7 @@ def bench_render(specs, budgets=(DEFAULT_MAX_FACES,), steps=60, rounds=3, out=No
             print(format_rows(rep), flush=True)
             reports.append(rep)
             if image and len(reports) == 1:
-                names = ["original"] + [f"simplified {b}" for b in budgets]
+                names = ["original"] + [f"simplified {b[0]}/{b[1]:g}" for b in budgets]
                 side_by_side(images, names, image)
     if out:
         from .hdf5io import write_json_atomic

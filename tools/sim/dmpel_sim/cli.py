@@ -12,7 +12,7 @@ import sys
 import time
 
 from .errors import SimError
-from .render_meshes import DEFAULT_MAX_FACES, RenderMeshes
+from .render_meshes import DEFAULT_MAX_FACES, DEFAULT_MIN_KEEP, RenderMeshes
 
 
 class _Parser(argparse.ArgumentParser):
@@ -80,6 +80,7 @@ def build_parser():
     p.add_argument("--seed", type=int, default=0, help="seed (default 0)")
     p.add_argument("--t-syn", type=int, default=1, help="router synchronisation interval in steps (default 1)")
     p.add_argument("--top-k", type=int, default=None, help="keep the K largest router coefficients per sub-module")
+    _add_action(p)
     p.add_argument("--video", default=None, metavar="DIR", help="agentview video of the first episode of each task")
     p.add_argument("--record-coefficients", action="store_true",
                    help="store the router coefficients of the first episode of the first task")
@@ -91,8 +92,9 @@ def build_parser():
                                             "pixel difference of the simplified renders")
     p.add_argument("--tasks", nargs="+", default=["libero_object:0"], metavar="SUITE:TASKS",
                    help="e.g. libero_object:0 libero_spatial:0 libero_90:2,46 (default libero_object:0)")
-    p.add_argument("--max-faces", default=str(DEFAULT_MAX_FACES),
-                   help=f"face budgets per mesh to compare, comma-separated (default {DEFAULT_MAX_FACES})")
+    p.add_argument("--max-faces", default=f"{DEFAULT_MAX_FACES}/{DEFAULT_MIN_KEEP:g}",
+                   help="budgets to compare, comma-separated FACES[/MIN_KEEP]: a mesh keeps max(FACES, MIN_KEEP x "
+                        f"its faces) (default {DEFAULT_MAX_FACES}/{DEFAULT_MIN_KEEP:g})")
     p.add_argument("--steps", type=int, default=60, help="expert steps replayed per variant and round (default 60)")
     p.add_argument("--rounds", type=int, default=3, help="interleaved rounds; medians are reported (default 3)")
     p.add_argument("--out", default=None, help="write the dmpel.bench_render JSON here")
@@ -106,6 +108,7 @@ def build_parser():
     p.add_argument("--slot", type=int, default=0, help="lifelong slot of the demos' task (default 0)")
     p.add_argument("--t-syn", type=int, default=1, help="router synchronisation interval in steps (default 1)")
     p.add_argument("--top-k", type=int, default=None, help="keep the K largest router coefficients per sub-module")
+    _add_action(p)
     p.add_argument("--render-meshes", type=_render_kind, default=None, metavar="simplified|original",
                    help="the render the demo file must record (error if it records the other; default: any)")
     p.add_argument("--out", default=None, help="also write the dmpel.openloop JSON report here")
@@ -118,6 +121,17 @@ def _render_kind(text):
         return RenderMeshes(text)
     except ValueError:
         raise argparse.ArgumentTypeError(f"unknown render-mesh kind '{text}' (choose simplified or original)")
+
+
+ACTIONS = ("mode", "sample", "gripper-sign")
+
+
+def _add_action(p):
+    p.add_argument("--action", choices=ACTIONS, default=None,
+                   help="how the action is read from the policy's mixture: mode (the likeliest mode's mean; "
+                        "default), sample (a mode drawn by its weight, seeded by --seed; one stream per "
+                        "worker), gripper-sign (gripper +-1 by the side with more mass, arm from that side's "
+                        "strongest mode)")
 
 
 def _add_render(p, what):
@@ -138,12 +152,16 @@ def cmd_bench_render(args):
         suite, spec = item.split(":", 1)
         E.check_suite(suite)
         specs.append((suite, spec))
-    try:
-        budgets = [int(x) for x in args.max_faces.split(",") if x.strip()]
-    except ValueError:
-        raise SimError(f"bad --max-faces '{args.max_faces}'", hint="a comma-separated list of face counts")
-    if not budgets or min(budgets) < 4:
-        raise SimError(f"bad --max-faces '{args.max_faces}' (each budget at least 4 faces)")
+    budgets = []
+    for item in args.max_faces.split(","):
+        faces, _, keep = item.strip().partition("/")
+        try:
+            budgets.append((int(faces), float(keep) if keep else DEFAULT_MIN_KEEP))
+        except ValueError:
+            raise SimError(f"bad --max-faces '{args.max_faces}'",
+                           hint="a comma-separated list of FACES or FACES/MIN_KEEP, e.g. 1000,2000/0.1")
+    if not budgets or min(b[0] for b in budgets) < 4 or not all(0 <= b[1] <= 1 for b in budgets):
+        raise SimError(f"bad --max-faces '{args.max_faces}' (at least 4 faces, min_keep in 0-1)")
     if args.steps < 1 or args.rounds < 1:
         raise SimError("--steps and --rounds must be at least 1")
     return bench_render(specs, budgets, steps=args.steps, rounds=args.rounds, out=args.out, image=args.image)
@@ -262,7 +280,8 @@ def cmd_eval(args):
     tasks = parse_id_list(args.tasks, "task list")
     slots = parse_id_list(args.slots, "slot list") if args.slots is not None else None
     if args.policy is not None:
-        spec = {"kind": "checkpoint", "path": os.path.abspath(args.policy), "t_syn": args.t_syn, "top_k": args.top_k}
+        spec = {"kind": "checkpoint", "path": os.path.abspath(args.policy), "t_syn": args.t_syn, "top_k": args.top_k,
+                "action": args.action, "action_seed": args.seed}
         label = args.policy
     else:
         spec = {"kind": "factory", "target": args.policy_factory, "kwargs": {}}
@@ -285,7 +304,7 @@ def cmd_openloop(args):
     if not os.path.isfile(args.demos):
         raise SimError(f"{args.demos}: no such demo file")
     rep = openloop(os.path.abspath(args.policy), args.demos, episodes=args.episodes, slot=args.slot,
-                   t_syn=args.t_syn, top_k=args.top_k, render_meshes=args.render_meshes)
+                   t_syn=args.t_syn, top_k=args.top_k, render_meshes=args.render_meshes, action=args.action)
     if args.out:
         from .hdf5io import write_json_atomic
 

@@ -121,8 +121,10 @@ def _checkpoint_files(path):
 def make_policy(spec):
     """Build the harness policy described by `spec` (a JSON-able dict).
 
-    {"kind": "checkpoint", "path": DIR, "t_syn": 1, "top_k": None}: the Rust
-    runtime through the `dmpel_py` extension module.
+    {"kind": "checkpoint", "path": DIR, "t_syn": 1, "top_k": None, "action": None}: the
+    Rust runtime through the `dmpel_py` extension module; `action` (mode | sample |
+    gripper-sign, default the module's: mode) says how an action is read from the
+    mixture, `action_seed` seeds "sample".
     {"kind": "factory", "target": "module:callable", "kwargs": {...}}: an
     in-process Python policy (tests, references); the callable returns a
     harness policy or a `dmpel_py.Policy`-like object."""
@@ -135,7 +137,9 @@ def make_policy(spec):
             raise SimError(f"cannot import the policy module dmpel_py: {exc}",
                            hint="run `tools/dmpel-sim setup` to build and install it")
         try:
-            p = dmpel_py.Policy(spec["path"], t_syn=int(spec.get("t_syn", 1)), top_k=spec.get("top_k"))
+            p = dmpel_py.Policy(spec["path"], t_syn=int(spec.get("t_syn", 1)), top_k=spec.get("top_k"),
+                                **({"action": spec["action"], "seed": int(spec.get("action_seed", 0))}
+                                   if spec.get("action") else {}))
         except Exception as exc:  # the Rust error message, as a Python exception
             raise SimError(f"cannot load policy '{spec['path']}': {exc}")
         return RuntimePolicy(p)

@@ -73,7 +73,7 @@ def demo_render_meshes(data, path):
     return RenderMeshes.parse(env_args.get("render_meshes", RenderMeshes.ORIGINAL.value))
 
 
-def openloop(policy_dir, demo_file, episodes=None, slot=0, t_syn=1, top_k=None, render_meshes=None):
+def openloop(policy_dir, demo_file, episodes=None, slot=0, t_syn=1, top_k=None, render_meshes=None, action=None):
     """The open-loop report (a dict, format `dmpel.openloop`)."""
     import dmpel_py
 
@@ -86,7 +86,7 @@ def openloop(policy_dir, demo_file, episodes=None, slot=0, t_syn=1, top_k=None, 
             raise SimError(f"{demo_file}: `data` attribute `env_args` records render_meshes={recorded}, "
                            f"not {render_meshes}")
         try:
-            policy = dmpel_py.Policy(policy_dir, t_syn, top_k)
+            policy = dmpel_py.Policy(policy_dir, t_syn, top_k, **({"action": action} if action else {}))
         except RuntimeError as e:
             raise SimError(f"{policy_dir}: {e}")
         pred, true = [], []
@@ -119,6 +119,7 @@ def openloop(policy_dir, demo_file, episodes=None, slot=0, t_syn=1, top_k=None, 
         "demos": demo_file,
         "instruction": instruction,
         "render_meshes": recorded.value,
+        "action": action or "mode",
         "episodes": len(names),
         "steps": int(true.shape[0]),
         "dims": list(dims),

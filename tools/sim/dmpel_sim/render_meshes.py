@@ -40,7 +40,10 @@ from .errors import SimError
 
 # Faces per mesh above which a visual mesh is decimated (chosen by measurement:
 # tools/sim/README.md, "Render meshes"); every mesh at or below it is kept as it is.
-DEFAULT_MAX_FACES = 2000
+DEFAULT_MAX_FACES = 1000
+# ... but never fewer than this fraction of its faces: scanned meshes (the basket) carry
+# their look in a texture atlas of many small charts, which a deep cut tears apart
+DEFAULT_MIN_KEEP = 0.2
 HIDDEN_GROUP = 3          # MuJoCo's default MjvOption draws geom groups 0-2 only
 SUFFIX = "__dmpel_render"
 SETTINGS_VERSION = 1
@@ -66,12 +69,12 @@ class RenderMeshes(enum.Enum):
         return self.value
 
 
-def render_record(kind, max_faces=DEFAULT_MAX_FACES):
+def render_record(kind, max_faces=DEFAULT_MAX_FACES, min_keep=DEFAULT_MIN_KEEP):
     """What output files record about the render: {render_meshes, render_mesh_settings}."""
     kind = kind if isinstance(kind, RenderMeshes) else RenderMeshes.parse(str(kind))
     return {
         "render_meshes": kind.value,
-        "render_mesh_settings": settings(max_faces) if kind is RenderMeshes.SIMPLIFIED else None,
+        "render_mesh_settings": settings(max_faces, min_keep) if kind is RenderMeshes.SIMPLIFIED else None,
     }
 
 
@@ -79,7 +82,11 @@ def state_root():
     return Path(__file__).resolve().parents[2] / ".sim-state" / "render-meshes"
 
 
-def settings(max_faces=DEFAULT_MAX_FACES):
+def target_faces(faces, max_faces, min_keep):
+    return max(int(max_faces), int(np.ceil(min_keep * faces)))
+
+
+def settings(max_faces=DEFAULT_MAX_FACES, min_keep=DEFAULT_MIN_KEEP):
     """Everything that determines a simplified mesh besides its source."""
     from importlib.metadata import version
 
@@ -88,6 +95,7 @@ def settings(max_faces=DEFAULT_MAX_FACES):
         "library": f"pymeshlab {version('pymeshlab')}",
         "filter": "meshing_decimation_quadric_edge_collapse_with_texture",
         "max_faces": int(max_faces),
+        "min_keep": float(min_keep),
         "weld": "meshing_merge_close_vertices 1e-4 %",
         "qualitythr": 0.3,
         "preservenormal": True,
@@ -166,6 +174,18 @@ def read_obj(path):
     return v, t
 
 
+def read_stl(path):
+    """A binary STL as a triangle soup of positions (ASCII STL is refused by name)."""
+    b = Path(path).read_bytes()
+    if len(b) < 84 or b[:5] == b"solid" and len(b) != 84 + 50 * int(np.frombuffer(b[80:84], "<u4")[0]):
+        raise SimError(f"{path}: not a binary STL file (ASCII STL is not simplified)")
+    n = int(np.frombuffer(b[80:84], "<u4")[0])
+    if len(b) != 84 + 50 * n:
+        raise SimError(f"{path}: corrupt STL file ({n} triangles need {84 + 50 * n} bytes, file has {len(b)})")
+    rec = np.frombuffer(b, np.dtype([("n", "<f4", 3), ("v", "<f4", (3, 3)), ("a", "<u2")]), n, 84)
+    return rec["v"].reshape(-1, 3).astype(np.float64)
+
+
 def face_count(path):
     p = Path(path)
     if p.suffix.lower() == ".msh":
@@ -181,7 +201,11 @@ def face_count(path):
                 if line.startswith("f "):
                     n += max(1, len(line.split()) - 3)
         return n
-    return None  # other formats (stl): not decimated
+    if p.suffix.lower() == ".stl":
+        with open(p, "rb") as f:
+            head = f.read(84)
+        return int(np.frombuffer(head[80:84], "<u4")[0]) if len(head) == 84 else None
+    return None  # other formats: not decimated
 
 
 def decimate(path, max_faces):
@@ -192,6 +216,8 @@ def decimate(path, max_faces):
     if p.suffix.lower() == ".msh":
         v, _n, t, f = read_msh(p)
         soup_v, soup_t = v[f.reshape(-1)].astype(np.float64), (t[f.reshape(-1)].astype(np.float64) if len(t) else None)
+    elif p.suffix.lower() == ".stl":
+        soup_v, soup_t = read_stl(p), None
     else:
         soup_v, soup_t = read_obj(p)
     nf = len(soup_v) // 3
@@ -237,9 +263,10 @@ def decimate(path, max_faces):
 class Store:
     """Simplified meshes for one settings dict, under state_root()/<settings id>/."""
 
-    def __init__(self, max_faces=DEFAULT_MAX_FACES, root=None):
-        self.settings = settings(max_faces)
+    def __init__(self, max_faces=DEFAULT_MAX_FACES, min_keep=DEFAULT_MIN_KEEP, root=None):
+        self.settings = settings(max_faces, min_keep)
         self.max_faces = int(max_faces)
+        self.min_keep = float(min_keep)
         self.dir = Path(root or state_root()) / settings_id(self.settings)
         self.notes = []   # what was (re)built, for the caller to print outside quiet blocks
 
@@ -281,10 +308,10 @@ class Store:
             if mesh_path.exists() or stamp_path.exists():
                 self.notes.append(f"rebuilding simplified mesh {mesh_path} ({why2})")
             elif not quiet:
-                self.notes.append(f"simplifying {src} ({n} faces -> {self.max_faces})")
+                self.notes.append(f"simplifying {src} ({n} faces -> {target_faces(n, self.max_faces, self.min_keep)})")
             stamp_path.unlink(missing_ok=True)
             try:
-                out = decimate(src, self.max_faces)
+                out = decimate(src, target_faces(n, self.max_faces, self.min_keep))
             except SimError:
                 raise
             except Exception as exc:
