@@ -32,6 +32,7 @@ use super::checkpoint::{
 use super::data::{cache_batch, samples, shuffle, Batch, Manifest, Sample, Source, TaskData};
 use super::ewc::Ewc;
 use super::gmm::ActionChoice;
+use super::render::RenderMeshes;
 use super::policy::{Policy, SUBMODULES};
 use super::replay::ReplayBuffer;
 use super::rng::SplitMix64;
@@ -128,6 +129,10 @@ pub struct EvalConfig {
     /// None: the evaluator's default (the likeliest mode's mean).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub action: Option<ActionChoice>,
+    /// The visual meshes the evaluator's cameras draw (`eval --render-meshes`); None: the
+    /// evaluator's default (simplified).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub render_meshes: Option<RenderMeshes>,
 }
 
 /// Everything a lifelong run is asked to do (stored in `run.json`).
@@ -383,6 +388,9 @@ fn closed_loop(
     }
     if let Some(a) = eval.action {
         cmd.args(["--action", a.name()]);
+    }
+    if let Some(r) = eval.render_meshes {
+        cmd.args(["--render-meshes", r.name()]);
     }
     if record {
         cmd.arg("--record-coefficients");

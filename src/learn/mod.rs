@@ -54,6 +54,7 @@ pub mod ops;
 pub mod policy;
 pub mod pretrain;
 pub mod probe;
+pub mod render;
 pub mod replay;
 pub mod rng;
 pub mod router;

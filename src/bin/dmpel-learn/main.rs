@@ -15,6 +15,7 @@ use dmpel::learn::gmm::ActionChoice;
 use dmpel::learn::lifelong::{self, EvalConfig, LifelongConfig, Method, RouterGrowth, RunOptions, Selection};
 use dmpel::learn::pretrain::{self, PretrainOptions};
 use dmpel::learn::probe::{self, Heldout, ProbeFile, ProbeOptions, DEFAULT_TARGETS};
+use dmpel::learn::render::RenderMeshes;
 use dmpel::learn::schedule::Schedule;
 use dmpel::learn::train::OptimConfig;
 
@@ -193,6 +194,10 @@ struct LifelongArgs {
     /// evaluator's own (the likeliest mode's mean)
     #[arg(long, value_enum)]
     eval_action: Option<ActionChoice>,
+    /// Visual meshes the evaluator's cameras draw (passed as `eval --render-meshes`);
+    /// default: what the training demos record. The other kind is allowed, with a warning
+    #[arg(long, value_enum)]
+    render_meshes: Option<RenderMeshes>,
     /// Override the pretrained policy's GMM std floor (stored in every checkpoint)
     #[arg(long)]
     min_std: Option<f64>,
@@ -305,6 +310,21 @@ fn lifelong_cmd(a: LifelongArgs) -> anyhow::Result<PathBuf> {
     if a.selection == Selection::ClosedLoop && a.sim.is_none() {
         return Err(UsageError("--selection closed-loop needs --sim (the evaluator, tools/dmpel-sim)".into()).into());
     }
+    let trained_on = training_render(&manifest)?;
+    let render_meshes = a.render_meshes.or(trained_on);
+    if let (Some(t), Some(e)) = (trained_on, render_meshes) {
+        if t != e && a.sim.is_some() {
+            eprintln!(
+                "warning: the demos were rendered with {} meshes and the evaluation draws {} meshes: the policy \
+                 will see images unlike its training data\nhint: pass --render-meshes {} (or regenerate the demos \
+                 with tools/dmpel-sim generate --render-meshes {})",
+                t.name(),
+                e.name(),
+                t.name(),
+                e.name()
+            );
+        }
+    }
     c.eval = match a.sim {
         Some(p) => Some(EvalConfig {
             program: std::fs::canonicalize(&p).with_context(|| format!("--sim {}: not found", p.display()))?,
@@ -314,6 +334,7 @@ fn lifelong_cmd(a: LifelongArgs) -> anyhow::Result<PathBuf> {
             report_episodes: a.report_episodes,
             max_steps: a.max_steps,
             action: a.eval_action,
+            render_meshes,
         }),
         None => None,
     };
@@ -425,4 +446,25 @@ mod tests {
         use clap::CommandFactory;
         super::Cli::command().debug_assert();
     }
+}
+
+/// The render every task's demos record; an error when they disagree (one run trains on
+/// one kind of images).
+fn training_render(manifest: &Manifest) -> anyhow::Result<Option<RenderMeshes>> {
+    let mut kind: Option<(RenderMeshes, std::path::PathBuf)> = None;
+    for t in &manifest.tasks {
+        let Some(k) = dmpel::learn::render::recorded(&t.prepared)? else { continue };
+        match &kind {
+            Some((first, p)) if *first != k => anyhow::bail!(
+                "{} records render_meshes {} but {} records {}: one run trains on one kind of render",
+                t.prepared.display(),
+                k.name(),
+                p.display(),
+                first.name()
+            ),
+            Some(_) => {}
+            None => kind = Some((k, t.prepared.clone())),
+        }
+    }
+    Ok(kind.map(|k| k.0))
 }
