@@ -407,6 +407,36 @@ fn pruning_removes_exactly_the_under_activated_experts() {
     assert_eq!(res["experts"][2][0].as_u64().expect("n") as usize, sizes[0]);
 }
 
+#[test]
+fn every_output_gets_the_ordinary_mode() {
+    use std::os::unix::fs::PermissionsExt;
+    let status = std::fs::read_to_string("/proc/self/status").expect("status");
+    let umask = status.lines().find_map(|l| l.strip_prefix("Umask:")).expect("umask").trim();
+    let umask = u32::from_str_radix(umask, 8).expect("octal");
+    let st = setup();
+    let run = st.root.join("run-modes");
+    ok(&lifelong("dmpel", &run, &[]), "dmpel");
+    // Checkpoint folders, weights, replay buffers, results; the pretrained checkpoint,
+    // prepared files and caches of the setup.
+    fn walk(p: &Path, umask: u32, seen: &mut usize) {
+        let mode = std::fs::metadata(p).expect("metadata").permissions().mode() & 0o7777;
+        let want = if p.is_dir() { 0o777 & !umask } else { 0o666 & !umask };
+        assert_eq!(mode, want, "{}: mode {mode:o}", p.display());
+        *seen += 1;
+        if p.is_dir() {
+            for e in std::fs::read_dir(p).expect("read_dir") {
+                walk(&e.expect("entry").path(), umask, seen);
+            }
+        }
+    }
+    let mut seen = 0;
+    for p in [run.clone(), st.pretrained.clone(), st.root.join("prepared"), st.root.join("caches")] {
+        walk(&p, umask, &mut seen);
+    }
+    assert!(run.join("task-00").join("replay.mcap").is_file() && run.join("task-02").is_dir());
+    assert!(seen > 10, "only {seen} entries");
+}
+
 fn read_json(p: &Path) -> serde_json::Value {
     serde_json::from_str(&std::fs::read_to_string(p).expect("read")).expect("json")
 }

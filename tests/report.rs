@@ -402,3 +402,28 @@ fn results_round_trip_through_serde() {
     assert!(!text.contains("activation") && !text.contains("replay_bytes") && text.contains("er_bytes"));
     assert_eq!(er.wall_s.0[1], ("task-01".to_string(), 118.25));
 }
+
+#[test]
+fn report_files_and_folders_get_the_ordinary_mode() {
+    use std::os::unix::fs::PermissionsExt;
+    let status = std::fs::read_to_string("/proc/self/status").unwrap();
+    let umask = status.lines().find_map(|l| l.strip_prefix("Umask:")).unwrap().trim();
+    let umask = u32::from_str_radix(umask, 8).unwrap();
+    let tmp = tempfile::tempdir().unwrap();
+    let runs = three_runs(tmp.path());
+    let out = tmp.path().join("out");
+    // A killed report run's temporaries, removed by the next run.
+    std::fs::create_dir_all(out.join(".plots.tmp-dead01")).unwrap();
+    std::fs::write(out.join(".plots.tmp-dead01/matrix.svg"), "partial").unwrap();
+    std::fs::write(out.join(".report.md.tmp-dead02"), "partial").unwrap();
+    report::write_report(&runs, None, &out).unwrap();
+    let mode = |p: &Path| std::fs::metadata(p).unwrap().permissions().mode() & 0o7777;
+    assert_eq!(mode(&out.join("report.md")), 0o666 & !umask);
+    assert_eq!(mode(&out.join("plots")), 0o777 & !umask);
+    assert_eq!(mode(&out.join("plots/run-01-dmpel")), 0o777 & !umask);
+    assert_eq!(mode(&out.join("plots/run-03-multitask/matrix.svg")), 0o666 & !umask);
+    let mut names: Vec<String> =
+        std::fs::read_dir(&out).unwrap().map(|e| e.unwrap().file_name().to_string_lossy().into_owned()).collect();
+    names.sort();
+    assert_eq!(names, ["plots", "report.md"], "temporaries left");
+}

@@ -86,12 +86,13 @@ fn write_dir(dir: &Path, files: impl FnOnce(&Path) -> anyhow::Result<()>) -> any
     let parent = dir.parent().unwrap_or(Path::new("."));
     std::fs::create_dir_all(parent).with_context(|| format!("{}: cannot create", parent.display()))?;
     let name = dir.file_name().and_then(|n| n.to_str()).unwrap_or("checkpoint");
-    let tmp = tempfile::Builder::new().prefix(&format!(".{name}.")).suffix(".tmp").tempdir_in(parent)?;
+    let tmp = crate::atomic::temp_dir(parent, &format!(".{name}."), ".tmp")?;
     files(tmp.path())?;
+    tmp.ordinary_modes().with_context(|| format!("{}: cannot set modes", tmp.path().display()))?;
     if dir.exists() {
         std::fs::remove_dir_all(dir).with_context(|| format!("{}: cannot replace", dir.display()))?;
     }
-    let tmp = tmp.keep();
+    let (tmp, _lock) = tmp.keep();
     std::fs::rename(&tmp, dir).with_context(|| format!("{}: cannot rename into place", dir.display()))?;
     Ok(())
 }

@@ -138,13 +138,13 @@ impl Ewc {
             Some(p) if !p.as_os_str().is_empty() => p,
             _ => Path::new("."),
         };
-        let tmp = tempfile::Builder::new()
-            .prefix(".dmpel-ewc-")
-            .suffix(".safetensors.tmp")
-            .tempfile_in(dir)
-            .map_err(|e| ferr(format!("cannot create a temporary file in {}: {e}", dir.display())))?;
-        candle_core::safetensors::save(&tensors, tmp.path()).map_err(|e| ferr(e.to_string()))?;
-        tmp.persist(path).map_err(|e| ferr(e.error.to_string()))?;
+        // safetensors writes through a private temporary of its own: into a folder of ours.
+        let tmp = crate::atomic::temp_dir(dir, ".dmpel-ewc-", ".tmp")
+            .map_err(|e| ferr(format!("cannot create a temporary folder in {}: {e}", dir.display())))?;
+        let staged = tmp.path().join("ewc.safetensors");
+        candle_core::safetensors::save(&tensors, &staged).map_err(|e| ferr(e.to_string()))?;
+        tmp.ordinary_modes().map_err(|e| ferr(e.to_string()))?;
+        std::fs::rename(&staged, path).map_err(|e| ferr(e.to_string()))?;
         Ok(())
     }
 

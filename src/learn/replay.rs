@@ -318,10 +318,7 @@ impl ReplayBuffer {
             Some(p) if !p.as_os_str().is_empty() => p,
             _ => Path::new("."),
         };
-        let tmp = tempfile::Builder::new()
-            .prefix(".dmpel-replay-")
-            .suffix(".mcap.tmp")
-            .tempfile_in(dir)
+        let tmp = crate::atomic::temp_file(dir, ".dmpel-replay-", ".mcap.tmp")
             .map_err(|e| ferr(format!("cannot create a temporary file in {}: {e}", dir.display())))?;
         let (file, tmp_path) = tmp.into_parts();
         let mut w = mcap::WriteOptions::new()
@@ -355,8 +352,8 @@ impl ReplayBuffer {
         let bw = w.into_inner();
         let f = bw.into_inner().map_err(|e| ferr(e.error().to_string()))?;
         f.sync_all().map_err(|e| ferr(e.to_string()))?;
-        drop(f);
         tmp_path.persist(path).map_err(|e| ferr(e.error.to_string()))?;
+        drop(f);
         Ok(())
     }
 

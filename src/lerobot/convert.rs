@@ -281,11 +281,7 @@ pub fn convert_task(
         return Err(ConvertError::Exists(output));
     }
     let werr = |e: String| ConvertError::Write(output.clone(), e);
-    let tmp = tempfile::Builder::new()
-        .prefix(".dmpel-convert-")
-        .suffix(".mcap.tmp")
-        .tempfile_in(out_dir)
-        .map_err(|e| werr(e.to_string()))?;
+    let tmp = crate::atomic::temp_file(out_dir, ".dmpel-convert-", ".mcap.tmp").map_err(|e| werr(e.to_string()))?;
     let (tmp_file, tmp_path) = tmp.into_parts();
     let w = BufWriter::with_capacity(1 << 20, tmp_file);
     let mut writer = PreparedWriter::new(w, plan.keys.clone(), plan.fps, IMAGE_CONVENTION, &opts.writer)
@@ -426,7 +422,8 @@ pub fn convert_task(
     let f = w.into_inner().map_err(|e| werr(e.to_string()))?;
     f.sync_all().map_err(|e| werr(e.to_string()))?;
     let output_bytes = f.metadata().map(|m| m.len()).unwrap_or(0);
-    drop(f);
+    // The file (and its lock) stays open until the rename is done.
     tmp_path.persist(&output).map_err(|e| werr(e.error.to_string()))?;
+    drop(f);
     Ok(Outcome::Written { output, episodes: written, steps, input_bytes: source_bytes, output_bytes, skipped })
 }

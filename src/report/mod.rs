@@ -350,7 +350,7 @@ fn write_output(out_dir: &Path, markdown: &str, files: &[(PathBuf, String)]) -> 
 
     // Everything that can fail on content or space happens here, under temporary names
     // (removed on error when the temporaries drop).
-    let tmp = tempfile::Builder::new().prefix(".plots.tmp-").tempdir_in(out_dir).map_err(write_err(out_dir))?;
+    let tmp = crate::atomic::temp_dir(out_dir, ".plots.tmp-", "").map_err(write_err(out_dir))?;
     for (rel, text) in files {
         let path = tmp.path().join(rel);
         if let Some(parent) = path.parent() {
@@ -361,13 +361,13 @@ fn write_output(out_dir: &Path, markdown: &str, files: &[(PathBuf, String)]) -> 
     let mark = tmp.path().join(PLOTS_MARK);
     std::fs::write(&mark, format!("plots of dmpel report {}\n", env!("CARGO_PKG_VERSION")))
         .map_err(write_err(&mark))?;
-    let mut md = tempfile::Builder::new().prefix(".report.md.tmp-").tempfile_in(out_dir).map_err(write_err(out_dir))?;
+    let mut md = crate::atomic::temp_file(out_dir, ".report.md.tmp-", "").map_err(write_err(out_dir))?;
     md.write_all(markdown.as_bytes()).and_then(|_| md.as_file().sync_all()).map_err(write_err(md.path()))?;
 
     // The swap: old plots aside, new plots in, report.md over the old one, old plots removed.
     let old = if plots_dir.exists() {
-        let aside = tempfile::Builder::new().prefix(".plots.old-").tempdir_in(out_dir).map_err(write_err(out_dir))?;
-        let aside = aside.keep();
+        let aside = crate::atomic::temp_dir(out_dir, ".plots.old-", "").map_err(write_err(out_dir))?;
+        let (aside, _lock) = aside.keep();
         if let Err(source) = std::fs::rename(&plots_dir, &aside) {
             let _ = std::fs::remove_dir(&aside);
             return Err(ReportError::Write { path: plots_dir, source });
@@ -376,7 +376,7 @@ fn write_output(out_dir: &Path, markdown: &str, files: &[(PathBuf, String)]) -> 
     } else {
         None
     };
-    let new = tmp.keep();
+    let (new, _new_lock) = tmp.keep();
     if let Err(source) = std::fs::rename(&new, &plots_dir) {
         if let Some(old) = &old {
             let _ = std::fs::rename(old, &plots_dir);
