@@ -314,11 +314,7 @@ pub fn cache_file(
     let (ids, text) = encoder.embed_text(file.instruction())?;
 
     let werr = |e: String| CacheError::Write(output.clone(), e);
-    let tmp = tempfile::Builder::new()
-        .prefix(".dmpel-cache-")
-        .suffix(".mcap.tmp")
-        .tempfile_in(out_dir)
-        .map_err(|e| werr(e.to_string()))?;
+    let tmp = crate::atomic::temp_file(out_dir, ".dmpel-cache-", ".mcap.tmp").map_err(|e| werr(e.to_string()))?;
     let (tmp_file, tmp_path) = tmp.into_parts();
     let mut w = CacheWriter::new(BufWriter::with_capacity(1 << 20, tmp_file), &cameras, opts)
         .map_err(|e| werr(e.to_string()))?;
@@ -435,8 +431,9 @@ pub fn cache_file(
     bw.flush().map_err(|e| werr(e.to_string()))?;
     let f = bw.into_inner().map_err(|e| werr(e.to_string()))?;
     f.sync_all().map_err(|e| werr(e.to_string()))?;
-    drop(f);
+    // The file (and its lock) stays open until the rename is done.
     tmp_path.persist(&output).map_err(|e| werr(e.error.to_string()))?;
+    drop(f);
     Ok(Outcome::Written { output, frames, episodes: episodes.len() })
 }
 
@@ -519,7 +516,7 @@ impl<W: Write + Seek> CacheWriter<W> {
             }
             StoreDType::F32 => {
                 let le: Vec<u8> = vals.iter().flat_map(|v| v.to_le_bytes()).collect();
-                msgs::encode_array(time, DType::Float32, shape, &le)
+                msgs::encode_array_in_frame(time, frame_id, DType::Float32, shape, &le)
             }
         };
         self.sequence = self.sequence.wrapping_add(1);

@@ -207,8 +207,20 @@ pub fn encode_joint_state(stamp_ns: u64, names: &[&str], position_le: &[u8]) -> 
 }
 
 pub fn encode_array(stamp_ns: u64, dtype: DType, row_shape: &[usize], data_le: &[u8]) -> Vec<u8> {
-    let mut w = CdrWriter::with_capacity(data_le.len() + 32 + row_shape.len() * 4);
-    header(&mut w, stamp_ns, "");
+    encode_array_in_frame(stamp_ns, "", dtype, row_shape, data_le)
+}
+
+/// A `dmpel_msgs/msg/<T>Array` message whose header names a frame (the camera, for
+/// image embeddings).
+pub fn encode_array_in_frame(
+    stamp_ns: u64,
+    frame_id: &str,
+    dtype: DType,
+    row_shape: &[usize],
+    data_le: &[u8],
+) -> Vec<u8> {
+    let mut w = CdrWriter::with_capacity(data_le.len() + 32 + row_shape.len() * 4 + frame_id.len());
+    header(&mut w, stamp_ns, frame_id);
     let shape: Vec<u32> = row_shape.iter().map(|&d| d as u32).collect();
     w.u32_seq(&shape);
     w.primitive_seq(dtype.size(), data_le);
