@@ -5,9 +5,11 @@ use std::collections::BTreeMap;
 
 use serde::Serialize;
 
+use crate::convert::SourceFormat;
 use crate::format::msgs::{MessageKind, MESSAGE_ENCODING, SCHEMA_ENCODING};
 use crate::format::reader::PreparedFile;
-use crate::format::{step_time_ns, EPISODE_TOPIC, PROFILE};
+use crate::format::{meta, step_time_ns, EPISODE_TOPIC, PROFILE};
+use crate::libero::{Extra, ExtraKind, LIBERO_KEYS};
 
 #[derive(Debug, Serialize)]
 pub struct ChannelSummary {
@@ -28,6 +30,18 @@ pub struct ChunkGroup {
     pub compressed_bytes: u64,
 }
 
+/// Something a LIBERO-layout source held that LIBERO itself does not write, and where
+/// the prepared file keeps it. Per-demo paths read `data/demo_*/...`.
+#[derive(Debug, Serialize)]
+pub struct KeptKey {
+    pub path: String,
+    /// `channel <topic>`, `dataset in hdf5.extra` or `group in hdf5.extra`.
+    pub kept_as: String,
+    /// Attribute names it carries (kept in `hdf5.extra`).
+    #[serde(skip_serializing_if = "Vec::is_empty")]
+    pub attributes: Vec<String>,
+}
+
 #[derive(Debug, Serialize)]
 pub struct Inspection {
     pub file: String,
@@ -44,6 +58,49 @@ pub struct Inspection {
     pub uncompressed_bytes: u64,
     pub compressed_bytes: u64,
     pub compression_ratio: f64,
+    /// LIBERO sources: keys kept that LIBERO does not write (robomimic filter keys, added groups).
+    pub kept_beyond_libero: Vec<KeptKey>,
+}
+
+/// `data/demo_12/obs/x` → `data/demo_*/obs/x`.
+fn demo_pattern(path: &str) -> String {
+    let mut parts: Vec<&str> = path.split('/').collect();
+    if parts.len() > 1 && parts[0] == "data" && parts[1].strip_prefix("demo_").is_some_and(|n| n.parse::<u64>().is_ok())
+    {
+        parts[1] = "demo_*";
+    }
+    parts.join("/")
+}
+
+fn kept_beyond_libero(f: &PreparedFile) -> Vec<KeptKey> {
+    if f.info().get("source_format").map(String::as_str) != Some(SourceFormat::LiberoHdf5.name()) {
+        return Vec::new();
+    }
+    let mut kept: BTreeMap<String, KeptKey> = BTreeMap::new();
+    for k in f.keys().iter().filter(|k| !LIBERO_KEYS.contains(&k.key.as_str())) {
+        let path = format!("data/demo_*/{}", k.key);
+        kept.insert(path.clone(), KeptKey { path, kept_as: format!("channel {}", k.topic), attributes: Vec::new() });
+    }
+    for (path, v) in f.metadata(meta::HDF5_EXTRA).into_iter().flatten() {
+        let Ok(x) = serde_json::from_str::<Extra>(v) else { continue };
+        let path = demo_pattern(path);
+        let kept_as = match (x.kind, &x.value) {
+            (ExtraKind::Group, _) => "group in hdf5.extra".to_string(),
+            (ExtraKind::Dataset, Some(_)) => "dataset in hdf5.extra".to_string(),
+            (ExtraKind::Dataset, None) => {
+                let key = path.strip_prefix("data/demo_*/").unwrap_or(&path);
+                f.keys().iter().find(|k| k.key == key).map_or("channel".into(), |k| format!("channel {}", k.topic))
+            }
+        };
+        let e = kept.entry(path.clone()).or_insert(KeptKey { path, kept_as, attributes: Vec::new() });
+        for a in x.attrs.keys() {
+            if !e.attributes.contains(a) {
+                e.attributes.push(a.clone());
+            }
+        }
+        e.attributes.sort();
+    }
+    kept.into_values().collect()
 }
 
 pub fn inspect(f: &PreparedFile) -> Inspection {
@@ -105,6 +162,7 @@ pub fn inspect(f: &PreparedFile) -> Inspection {
         uncompressed_bytes: uncompressed,
         compressed_bytes: compressed,
         compression_ratio: if compressed > 0 { uncompressed as f64 / compressed as f64 } else { 1.0 },
+        kept_beyond_libero: kept_beyond_libero(f),
     }
 }
 
@@ -199,6 +257,24 @@ pub fn validate(f: &PreparedFile, limit: usize) -> Vec<String> {
                 }
             }
             Err(err) => report(err.to_string()),
+        }
+    }
+    // Content beyond LIBERO's layout: typed entries export can write back.
+    for (path, v) in f.metadata(meta::HDF5_EXTRA).into_iter().flatten() {
+        match serde_json::from_str::<Extra>(v) {
+            Ok(x) => {
+                let value = x.value.iter().chain(x.attrs.values());
+                if let Some(e) = value.filter_map(|a| a.to_array().err()).next() {
+                    report(format!("{}: entry `{path}`: {e}", meta::HDF5_EXTRA));
+                }
+                if let Some(e) = x.value.iter().chain(x.attrs.values()).find_map(|a| match a {
+                    crate::format::attrs::Attr::Strings(st) => st.values().err(),
+                    _ => None,
+                }) {
+                    report(format!("{}: entry `{path}`: {e}", meta::HDF5_EXTRA));
+                }
+            }
+            Err(e) => report(format!("{}: entry `{path}` is not a typed entry: {e}", meta::HDF5_EXTRA)),
         }
     }
     // No message outside the episodes.

@@ -166,11 +166,7 @@ fn convert_libero(
         return Err(ConvertError::Exists(output));
     }
     let werr = |e: String| ConvertError::Write(output.clone(), e);
-    let tmp = tempfile::Builder::new()
-        .prefix(".dmpel-convert-")
-        .suffix(".mcap.tmp")
-        .tempfile_in(out_dir)
-        .map_err(|e| werr(e.to_string()))?;
+    let tmp = crate::atomic::temp_file(out_dir, ".dmpel-convert-", ".mcap.tmp").map_err(|e| werr(e.to_string()))?;
     let (tmp_file, tmp_path) = tmp.into_parts();
     let source = libero::Source::open(&plan)?;
     let w = BufWriter::with_capacity(1 << 20, tmp_file);
@@ -225,13 +221,19 @@ fn convert_libero(
     if !plan.root_attrs.is_empty() {
         extra.push((meta::HDF5_ROOT_ATTRS.to_string(), attrs_record(&plan.root_attrs)));
     }
+    if !plan.extra.is_empty() {
+        let record =
+            plan.extra.iter().map(|(k, v)| (k.clone(), serde_json::to_string(v).unwrap_or_default())).collect();
+        extra.push((meta::HDF5_EXTRA.to_string(), record));
+    }
     let mut w = writer.finish(info, extra).map_err(|e| werr(e.to_string()))?;
     w.flush().map_err(|e| werr(e.to_string()))?;
     let f = w.into_inner().map_err(|e| werr(e.to_string()))?;
     f.sync_all().map_err(|e| werr(e.to_string()))?;
     let output_bytes = f.metadata().map(|m| m.len()).unwrap_or(0);
-    drop(f);
+    // The file (and its lock) stays open until the rename is done.
     tmp_path.persist(&output).map_err(|e| werr(e.error.to_string()))?;
+    drop(f);
     Ok(Outcome::Written {
         output,
         episodes: plan.demos.len(),

@@ -21,8 +21,66 @@ pub enum Attr {
     Utf8 { value: String },
     #[serde(rename = "ascii")]
     Ascii { value: String },
+    /// Strings that are not one variable-length string: arrays, and fixed-length strings.
+    #[serde(rename = "strings")]
+    Strings(StringsAttr),
     #[serde(untagged)]
     Numeric(NumericAttr),
+}
+
+/// `{"type": "strings", "charset": "ascii", "size": 8, "shape": [3], "value": [...]}`:
+/// `size` is the fixed length in bytes (null-padded, h5py's `S8`), absent for
+/// variable-length strings; `value` is a bare string when `shape` is `[]`, else a flat
+/// list in C order.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct StringsAttr {
+    pub charset: Charset,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub size: Option<usize>,
+    pub shape: Vec<usize>,
+    pub value: Value,
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Charset {
+    Ascii,
+    Utf8,
+}
+
+impl StringsAttr {
+    pub fn new(charset: Charset, size: Option<usize>, shape: Vec<usize>, mut values: Vec<String>) -> StringsAttr {
+        let value = if shape.is_empty() && values.len() == 1 {
+            Value::String(values.pop().unwrap_or_default())
+        } else {
+            Value::Array(values.into_iter().map(Value::String).collect())
+        };
+        StringsAttr { charset, size, shape, value }
+    }
+
+    /// The elements in C order, checked against the shape and the fixed size.
+    pub fn values(&self) -> Result<Vec<&str>, String> {
+        let values: Vec<&str> = match (&self.value, self.shape.is_empty()) {
+            (Value::String(s), true) => vec![s.as_str()],
+            (Value::Array(vs), false) => {
+                vs.iter().map(|v| v.as_str().ok_or_else(|| format!("{v} is not a string"))).collect::<Result<_, _>>()?
+            }
+            _ => return Err("string value does not match its shape".into()),
+        };
+        let count: usize = self.shape.iter().product();
+        if values.len() != count {
+            return Err(format!("shape {:?} but {} values", self.shape, values.len()));
+        }
+        for v in &values {
+            if self.charset == Charset::Ascii && !v.is_ascii() {
+                return Err(format!("{v:?} is not ASCII"));
+            }
+            if self.size.is_some_and(|n| v.len() > n) {
+                return Err(format!("{v:?} is longer than the fixed size {}", self.size.unwrap_or(0)));
+            }
+        }
+        Ok(values)
+    }
 }
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -76,7 +134,7 @@ impl Attr {
     pub fn as_str(&self) -> Option<&str> {
         match self {
             Attr::Utf8 { value } | Attr::Ascii { value } => Some(value),
-            Attr::Numeric(_) => None,
+            Attr::Strings(_) | Attr::Numeric(_) => None,
         }
     }
 }
@@ -135,6 +193,9 @@ mod tests {
             let mut map = AttrMap::new();
             map.insert("x".into(), attr);
             map.insert("s".into(), Attr::Utf8 { value: "é \"q\"".into() });
+            let names = vec!["demo_0".to_string(), "demo_1".into()];
+            map.insert("f".into(), Attr::Strings(StringsAttr::new(Charset::Ascii, Some(8), vec![2], names)));
+            map.insert("u".into(), Attr::Strings(StringsAttr::new(Charset::Utf8, None, vec![], vec!["ü".into()])));
             let back = from_json(&to_json(&map)).expect("json");
             assert_eq!(back, map);
             assert_eq!(back["x"].to_array().expect("array"), Some(a));

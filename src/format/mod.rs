@@ -36,6 +36,9 @@ pub mod meta {
     pub const HDF5_DATA_ATTRS: &str = "hdf5.data_attrs";
     /// Attributes of the source's root group, when it has any.
     pub const HDF5_ROOT_ATTRS: &str = "hdf5.root_attrs";
+    /// Content beyond LIBERO's layout, one typed-JSON entry per HDF5 path
+    /// (`dmpel::libero::Extra`), when the source has any.
+    pub const HDF5_EXTRA: &str = "hdf5.extra";
     /// `json`: a LeRobot source's `meta/info.json`, verbatim.
     pub const LEROBOT_INFO: &str = "lerobot.info";
     /// `json`: a LeRobot source's statistics (`meta/stats.json`, or for v2.1 the

@@ -7,12 +7,14 @@
 
 pub mod export;
 
+use std::collections::BTreeMap;
 use std::io::Read;
 use std::path::{Path, PathBuf};
 
-use hdf5::types::{FloatSize, IntSize, TypeDescriptor, VarLenAscii, VarLenUnicode};
+use hdf5::types::{FixedAscii, FixedUnicode, FloatSize, IntSize, TypeDescriptor, VarLenAscii, VarLenUnicode};
+use serde::{Deserialize, Serialize};
 
-use crate::format::attrs::{Attr, AttrMap};
+use crate::format::attrs::{Attr, AttrMap, Charset, StringsAttr};
 use crate::format::dtype::{Array, DType};
 use crate::format::KeySpec;
 
@@ -31,6 +33,51 @@ enum Class {
     Float,
     Uint8,
 }
+
+/// Per-step keys LIBERO's own files hold; `inspect` names the others.
+pub const LIBERO_KEYS: &[&str] = &[
+    "actions",
+    "dones",
+    "obs/agentview_rgb",
+    "obs/ee_ori",
+    "obs/ee_pos",
+    "obs/ee_states",
+    "obs/eye_in_hand_rgb",
+    "obs/gripper_states",
+    "obs/joint_states",
+    "rewards",
+    "robot_states",
+    "states",
+];
+
+/// Longest fixed-length string kept (bytes).
+pub const MAX_FIXED_STRING: usize = 1024;
+/// Largest dataset kept as metadata rather than as a channel (bytes of elements).
+pub const MAX_EXTRA_BYTES: usize = 16 << 20;
+
+/// Content beyond LIBERO's layout (robomimic's `mask` filter keys, groups users add),
+/// kept by HDF5 path in the `hdf5.extra` metadata record: groups (with their attributes),
+/// datasets that are not per-step arrays (with their value), and the attributes of
+/// nested groups and of per-step datasets (whose values are channels).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Extra {
+    pub kind: ExtraKind,
+    #[serde(default, skip_serializing_if = "AttrMap::is_empty")]
+    pub attrs: AttrMap,
+    /// A dataset's content when it is not a channel (same typed JSON as attributes).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub value: Option<Attr>,
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum ExtraKind {
+    Group,
+    Dataset,
+}
+
+/// Extras by HDF5 path (`mask/train`, `data/demo_0/annotations`), sorted: parents first.
+pub type ExtraMap = BTreeMap<String, Extra>;
 
 /// The control rate LIBERO records at, when `env_args` does not say.
 pub const DEFAULT_CONTROL_HZ: f64 = 20.0;
@@ -56,6 +103,8 @@ pub struct Plan {
     pub image_convention: String,
     pub root_attrs: AttrMap,
     pub data_attrs: AttrMap,
+    /// Everything else the file holds (see [`Extra`]).
+    pub extra: ExtraMap,
     /// Per-step arrays, in source (alphabetical) order.
     pub keys: Vec<KeySpec>,
     pub demos: Vec<DemoPlan>,
@@ -127,44 +176,101 @@ fn utf8(bytes: &[u8]) -> Result<String, String> {
     std::str::from_utf8(bytes).map(str::to_string).map_err(|e| format!("string is not valid UTF-8 ({e})"))
 }
 
+/// Reads an attribute's or a dataset's value with its exact type.
+fn read_value(c: &hdf5::Container) -> Result<Attr, String> {
+    let dt = c.dtype().map_err(|e| format!("unreadable type: {e}"))?;
+    let desc = dt.to_descriptor().map_err(|e| format!("unreadable type: {e}"))?;
+    let shape = c.shape();
+    let fixed = |n: usize, cs: Charset| -> Result<(), String> {
+        if n > MAX_FIXED_STRING {
+            return Err(format!("fixed-length strings over {MAX_FIXED_STRING} bytes are not supported ({n})"));
+        }
+        let desc = if cs == Charset::Ascii { TypeDescriptor::FixedAscii(n) } else { TypeDescriptor::FixedUnicode(n) };
+        match hdf5::Datatype::from_descriptor(&desc) {
+            Ok(nullpad) if nullpad == dt => Ok(()),
+            _ => Err("fixed-length strings other than null-padded ones (h5py's `S`) are not supported".into()),
+        }
+    };
+    let strings = |cs, size, values: Vec<String>| Attr::Strings(StringsAttr::new(cs, size, shape.clone(), values));
+    let e = |err: hdf5::Error| first_line(&err.to_string());
+    Ok(match &desc {
+        TypeDescriptor::VarLenUnicode => {
+            let v = c.read_raw::<VarLenUnicode>().map_err(e)?;
+            let v: Vec<String> = v.iter().map(|s| utf8(s.as_bytes())).collect::<Result<_, _>>()?;
+            match (c.is_scalar(), v.len()) {
+                (true, 1) => Attr::Utf8 { value: v.into_iter().next().unwrap_or_default() },
+                _ => strings(Charset::Utf8, None, v),
+            }
+        }
+        TypeDescriptor::VarLenAscii => {
+            let v = c.read_raw::<VarLenAscii>().map_err(e)?;
+            let v: Vec<String> = v.iter().map(|s| utf8(s.as_bytes())).collect::<Result<_, _>>()?;
+            match (c.is_scalar(), v.len()) {
+                (true, 1) => Attr::Ascii { value: v.into_iter().next().unwrap_or_default() },
+                _ => strings(Charset::Ascii, None, v),
+            }
+        }
+        TypeDescriptor::FixedAscii(n) => {
+            fixed(*n, Charset::Ascii)?;
+            let v = c.read_raw::<FixedAscii<MAX_FIXED_STRING>>().map_err(e)?;
+            strings(Charset::Ascii, Some(*n), v.iter().map(|s| utf8(s.as_bytes())).collect::<Result<_, _>>()?)
+        }
+        TypeDescriptor::FixedUnicode(n) => {
+            fixed(*n, Charset::Utf8)?;
+            let v = c.read_raw::<FixedUnicode<MAX_FIXED_STRING>>().map_err(e)?;
+            strings(Charset::Utf8, Some(*n), v.iter().map(|s| utf8(s.as_bytes())).collect::<Result<_, _>>()?)
+        }
+        d => match dtype_of(d) {
+            Some(dt) => {
+                let data = read_bytes(c, dt).map_err(e)?;
+                Attr::from_array(&Array::new(dt, shape.clone(), data))?
+            }
+            None => return Err(format!("unsupported type {}", describe(d))),
+        },
+    })
+}
+
 /// Reads every attribute of an object with its exact type.
 fn read_attrs(path: &Path, loc: &hdf5::Location, object: &str) -> Result<AttrMap, LiberoError> {
     let mut map = AttrMap::new();
     let names = loc.attr_names().map_err(|e| key_err(path, object, format!("cannot list attributes: {e}")))?;
     for name in names {
         let key = if object.is_empty() { format!("@{name}") } else { format!("{object}@{name}") };
-        let err = |m: String| key_err(path, &key, m);
-        let a = loc.attr(&name).map_err(|e| err(e.to_string()))?;
-        let desc = a.dtype().and_then(|t| t.to_descriptor()).map_err(|e| err(format!("unreadable type: {e}")))?;
-        let scalar_only = |what: &str| -> Result<(), LiberoError> {
-            if a.is_scalar() {
-                Ok(())
-            } else {
-                Err(err(format!("{what} arrays are not supported, only scalars")))
-            }
-        };
-        let attr = match &desc {
-            TypeDescriptor::VarLenUnicode => {
-                scalar_only("string")?;
-                let v: VarLenUnicode = a.read_scalar().map_err(|e| err(e.to_string()))?;
-                Attr::Utf8 { value: utf8(v.as_bytes()).map_err(err)? }
-            }
-            TypeDescriptor::VarLenAscii => {
-                scalar_only("string")?;
-                let v: VarLenAscii = a.read_scalar().map_err(|e| err(e.to_string()))?;
-                Attr::Ascii { value: utf8(v.as_bytes()).map_err(err)? }
-            }
-            d => match dtype_of(d) {
-                Some(dt) => {
-                    let data = read_bytes(&a, dt).map_err(|e| err(e.to_string()))?;
-                    Attr::from_array(&Array::new(dt, a.shape(), data)).map_err(err)?
-                }
-                None => return Err(err(format!("unsupported attribute type {}", describe(d)))),
-            },
-        };
-        map.insert(name, attr);
+        let a = loc.attr(&name).map_err(|e| key_err(path, &key, e.to_string()))?;
+        map.insert(name, read_value(&a).map_err(|m| key_err(path, &key, m))?);
     }
     Ok(map)
+}
+
+/// Keeps a dataset that is not a channel: its value and attributes.
+fn extra_dataset(path: &Path, ds: &hdf5::Dataset, full: &str) -> Result<Extra, LiberoError> {
+    let elems: usize = ds.shape().iter().product();
+    if elems.saturating_mul(ds.dtype().map(|t| t.size()).unwrap_or(1)) > MAX_EXTRA_BYTES {
+        return Err(key_err(
+            path,
+            full,
+            format!("is not a per-step array and too large to keep as metadata ({elems} elements)"),
+        ));
+    }
+    let value = read_value(ds).map_err(|m| key_err(path, full, m))?;
+    Ok(Extra { kind: ExtraKind::Dataset, attrs: read_attrs(path, ds, full)?, value: Some(value) })
+}
+
+/// Keeps everything below `g` (not a demonstration): groups, datasets, attributes.
+fn collect_extra(path: &Path, g: &hdf5::Group, at: &str, out: &mut ExtraMap) -> Result<(), LiberoError> {
+    for m in g.member_names().map_err(|e| key_err(path, at, e.to_string()))? {
+        let full = if at.is_empty() { m.clone() } else { format!("{at}/{m}") };
+        if let Ok(ds) = g.dataset(&m) {
+            out.insert(full.clone(), extra_dataset(path, &ds, &full)?);
+        } else if let Ok(sub) = g.group(&m) {
+            let attrs = read_attrs(path, &sub, &full)?;
+            out.insert(full.clone(), Extra { kind: ExtraKind::Group, attrs, value: None });
+            collect_extra(path, &sub, &full, out)?;
+        } else {
+            return Err(key_err(path, &full, "is neither a group nor a dataset"));
+        }
+    }
+    Ok(())
 }
 
 fn demo_number(name: &str) -> Option<u64> {
@@ -183,13 +289,23 @@ pub fn plan(path: &Path) -> Result<Plan, LiberoError> {
     }
     let file = hdf5::File::open(path).map_err(|e| LiberoError::Open(path.into(), first_line(&e.to_string())))?;
     let root_attrs = read_attrs(path, &file, "")?;
-    for m in file.member_names().map_err(|e| LiberoError::Open(path.into(), e.to_string()))? {
-        if m != "data" {
-            return Err(key_err(path, &m, "unexpected top-level member (a LIBERO file holds only `data`)"));
-        }
-    }
+    let mut extra = ExtraMap::new();
     let data =
         file.group("data").map_err(|_| key_err(path, "data", "missing group (not a LIBERO demonstration file)"))?;
+    // Members beside `data` (robomimic's `mask` filter keys, anything users add) are kept.
+    for m in file.member_names().map_err(|e| LiberoError::Open(path.into(), e.to_string()))? {
+        if m == "data" {
+            continue;
+        }
+        if let Ok(ds) = file.dataset(&m) {
+            extra.insert(m.clone(), extra_dataset(path, &ds, &m)?);
+        } else if let Ok(g) = file.group(&m) {
+            extra.insert(m.clone(), Extra { kind: ExtraKind::Group, attrs: read_attrs(path, &g, &m)?, value: None });
+            collect_extra(path, &g, &m, &mut extra)?;
+        } else {
+            return Err(key_err(path, &m, "is neither a group nor a dataset"));
+        }
+    }
     let data_attrs = read_attrs(path, &data, "data")?;
     let problem = data_attrs
         .get("problem_info")
@@ -213,9 +329,22 @@ pub fn plan(path: &Path) -> Result<Plan, LiberoError> {
         data_attrs.get("macros_image_convention").and_then(Attr::as_str).unwrap_or("unknown").to_string();
 
     let mut names = data.member_names().map_err(|e| key_err(path, "data", e.to_string()))?;
-    if let Some(bad) = names.iter().find(|n| demo_number(n).is_none()) {
-        return Err(key_err(path, format!("data/{bad}"), "unexpected member (expected only demo_<i> groups)"));
+    // Members of `data` that are not demonstrations are kept as extras.
+    for m in names.iter().filter(|n| demo_number(n).is_none() || data.group(n).is_err()) {
+        let full = format!("data/{m}");
+        if let Ok(ds) = data.dataset(m) {
+            extra.insert(full.clone(), extra_dataset(path, &ds, &full)?);
+        } else if let Ok(g) = data.group(m) {
+            extra.insert(
+                full.clone(),
+                Extra { kind: ExtraKind::Group, attrs: read_attrs(path, &g, &full)?, value: None },
+            );
+            collect_extra(path, &g, &full, &mut extra)?;
+        } else {
+            return Err(key_err(path, &full, "is neither a group nor a dataset"));
+        }
     }
+    names.retain(|n| demo_number(n).is_some() && data.group(n).is_ok());
     names.sort_by_key(|n| demo_number(n));
     if names.is_empty() {
         return Err(key_err(path, "data", "holds no demonstrations"));
@@ -229,7 +358,7 @@ pub fn plan(path: &Path) -> Result<Plan, LiberoError> {
         let attrs = read_attrs(path, &g, &format!("data/{name}"))?;
         // Every dataset below the demo, with its path relative to the demo.
         let mut found: Vec<(String, hdf5::Dataset)> = Vec::new();
-        collect_datasets(path, &g, "", &format!("data/{name}"), &mut found)?;
+        collect_datasets(path, &g, "", &format!("data/{name}"), &mut found, &mut extra)?;
         found.sort_by(|a, b| a.0.cmp(&b.0));
         let mut steps: Option<(usize, String)> = None;
         let mut demo_keys = Vec::with_capacity(found.len());
@@ -317,6 +446,7 @@ pub fn plan(path: &Path) -> Result<Plan, LiberoError> {
         image_convention,
         root_attrs,
         data_attrs,
+        extra,
         keys,
         demos,
         data_bytes,
@@ -327,25 +457,45 @@ fn first_line(s: &str) -> String {
     s.lines().next().unwrap_or(s).to_string()
 }
 
+/// The per-step datasets below a demo, by path relative to it; what else the demo holds
+/// (attributes of nested groups and datasets, empty groups, datasets that cannot be
+/// channels: strings, scalars) goes to `extra`.
 fn collect_datasets(
     path: &Path,
     g: &hdf5::Group,
     prefix: &str,
     where_: &str,
     out: &mut Vec<(String, hdf5::Dataset)>,
+    extra: &mut ExtraMap,
 ) -> Result<(), LiberoError> {
-    for m in g.member_names().map_err(|e| key_err(path, where_, e.to_string()))? {
+    let members = g.member_names().map_err(|e| key_err(path, where_, e.to_string()))?;
+    if members.is_empty() && !prefix.is_empty() {
+        extra
+            .insert(format!("{where_}/{prefix}"), Extra { kind: ExtraKind::Group, attrs: AttrMap::new(), value: None });
+    }
+    for m in members {
         let rel = if prefix.is_empty() { m.clone() } else { format!("{prefix}/{m}") };
+        let full = format!("{where_}/{rel}");
         if let Ok(ds) = g.dataset(&m) {
-            let n_attrs = ds.attr_names().map(|a| a.len()).unwrap_or(0);
-            if n_attrs > 0 {
-                return Err(key_err(path, format!("{where_}/{rel}"), "dataset attributes are not supported"));
+            let numeric = ds.dtype().and_then(|t| t.to_descriptor()).ok().as_ref().and_then(dtype_of).is_some();
+            let required = REQUIRED.iter().any(|r| r.0 == rel);
+            if required || (numeric && !ds.is_scalar()) {
+                let attrs = read_attrs(path, &ds, &full)?;
+                if !attrs.is_empty() {
+                    extra.insert(full, Extra { kind: ExtraKind::Dataset, attrs, value: None });
+                }
+                out.push((rel, ds));
+            } else {
+                extra.insert(full.clone(), extra_dataset(path, &ds, &full)?);
             }
-            out.push((rel, ds));
         } else if let Ok(sub) = g.group(&m) {
-            collect_datasets(path, &sub, &rel, where_, out)?;
+            let attrs = read_attrs(path, &sub, &full)?;
+            if !attrs.is_empty() {
+                extra.insert(full.clone(), Extra { kind: ExtraKind::Group, attrs, value: None });
+            }
+            collect_datasets(path, &sub, &rel, where_, out, extra)?;
         } else {
-            return Err(key_err(path, format!("{where_}/{rel}"), "is neither a group nor a dataset"));
+            return Err(key_err(path, full, "is neither a group nor a dataset"));
         }
     }
     Ok(())

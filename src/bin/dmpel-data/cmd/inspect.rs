@@ -56,6 +56,17 @@ fn print_summary(r: &Inspection) {
         let shape = format!("{:?}", c.shape);
         println!("  {:<28} {:<30} {:<8} {:<14} {:>8}", c.topic, c.schema, c.dtype, shape, c.messages);
     }
+    if !r.kept_beyond_libero.is_empty() {
+        println!("kept beyond LIBERO (keys LIBERO does not write)");
+        for k in &r.kept_beyond_libero {
+            let attrs = if k.attributes.is_empty() {
+                String::new()
+            } else {
+                format!(", attributes {}", k.attributes.join(", "))
+            };
+            println!("  {:<40} {}{attrs}", k.path, k.kept_as);
+        }
+    }
     println!("chunks");
     for g in &r.chunk_groups {
         let what =
