@@ -32,8 +32,8 @@ use super::checkpoint::{
 use super::data::{cache_batch, samples, shuffle, Batch, Manifest, Sample, Source, TaskData};
 use super::ewc::Ewc;
 use super::gmm::ActionChoice;
-use super::render::RenderMeshes;
 use super::policy::{Policy, SUBMODULES};
+use super::render::RenderMeshes;
 use super::replay::ReplayBuffer;
 use super::rng::SplitMix64;
 use super::router::{top_k_sizes, Router, RouterConfig};

@@ -303,10 +303,14 @@ def test_lifelong_run_evaluates_through_the_harness(generated, tiny_checkpoint, 
                         "--prepared", str(prepared), "--caches", str(caches), "--pretrained", str(tiny_checkpoint),
                         "--method", "dmpel", "--epochs", "1", "--batch", "8", "--selection", "closed-loop",
                         "--eval-every", "1", "--sim", str(TOOL), "--sim-workers", "1", "--selection-episodes", "1",
-                        "--report-episodes", "1", "--max-steps", str(steps), "-o", str(run)],
+                        "--report-episodes", "1", "--max-steps", str(steps), "-o", str(run),
+                        "--render-meshes", "original"],
                        capture_output=True, text=True, timeout=1200)
     assert r.returncode == 0, r.stderr
+    # the demos record simplified meshes: evaluating on LIBERO's own is allowed, and warned about
+    assert "warning: the demos were rendered with simplified meshes and the evaluation draws original" in r.stderr
     rep = json.loads((run / "task-00" / "eval-report.json").read_text())
+    assert rep["render_meshes"] == "original" and rep["render_mesh_settings"] is None
     assert rep["split"] == "report" and rep["tasks"][0]["episodes"][0]["init_state"] == 25
     coeffs = rep["coefficients"]
     assert (coeffs["task_id"], coeffs["init_state"]) == (TASK, 25)

@@ -439,15 +439,6 @@ fn main() -> ExitCode {
     }
 }
 
-#[cfg(test)]
-mod tests {
-    #[test]
-    fn cli_is_consistent() {
-        use clap::CommandFactory;
-        super::Cli::command().debug_assert();
-    }
-}
-
 /// The render every task's demos record; an error when they disagree (one run trains on
 /// one kind of images).
 fn training_render(manifest: &Manifest) -> anyhow::Result<Option<RenderMeshes>> {
@@ -467,4 +458,13 @@ fn training_render(manifest: &Manifest) -> anyhow::Result<Option<RenderMeshes>> 
         }
     }
     Ok(kind.map(|k| k.0))
+}
+
+#[cfg(test)]
+mod tests {
+    #[test]
+    fn cli_is_consistent() {
+        use clap::CommandFactory;
+        super::Cli::command().debug_assert();
+    }
 }
