@@ -46,7 +46,7 @@ DEFAULT_MAX_FACES = 1000
 DEFAULT_MIN_KEEP = 0.2
 HIDDEN_GROUP = 3          # MuJoCo's default MjvOption draws geom groups 0-2 only
 SUFFIX = "__dmpel_render"
-SETTINGS_VERSION = 1
+SETTINGS_VERSION = 2   # 2: STL meshes are no longer decimated
 
 
 class RenderMeshes(enum.Enum):
@@ -174,18 +174,6 @@ def read_obj(path):
     return v, t
 
 
-def read_stl(path):
-    """A binary STL as a triangle soup of positions (ASCII STL is refused by name)."""
-    b = Path(path).read_bytes()
-    if len(b) < 84 or b[:5] == b"solid" and len(b) != 84 + 50 * int(np.frombuffer(b[80:84], "<u4")[0]):
-        raise SimError(f"{path}: not a binary STL file (ASCII STL is not simplified)")
-    n = int(np.frombuffer(b[80:84], "<u4")[0])
-    if len(b) != 84 + 50 * n:
-        raise SimError(f"{path}: corrupt STL file ({n} triangles need {84 + 50 * n} bytes, file has {len(b)})")
-    rec = np.frombuffer(b, np.dtype([("n", "<f4", 3), ("v", "<f4", (3, 3)), ("a", "<u2")]), n, 84)
-    return rec["v"].reshape(-1, 3).astype(np.float64)
-
-
 def face_count(path):
     p = Path(path)
     if p.suffix.lower() == ".msh":
@@ -201,11 +189,9 @@ def face_count(path):
                 if line.startswith("f "):
                     n += max(1, len(line.split()) - 3)
         return n
-    if p.suffix.lower() == ".stl":
-        with open(p, "rb") as f:
-            head = f.read(84)
-        return int(np.frombuffer(head[80:84], "<u4")[0]) if len(head) == 84 else None
-    return None  # other formats: not decimated
+    # STL (robosuite's pedestal and hand) is left as it is: it has no normals, and
+    # MuJoCo's own smoothing of its hard edges is closer to the original than ours
+    return None
 
 
 def decimate(path, max_faces):
@@ -216,8 +202,6 @@ def decimate(path, max_faces):
     if p.suffix.lower() == ".msh":
         v, _n, t, f = read_msh(p)
         soup_v, soup_t = v[f.reshape(-1)].astype(np.float64), (t[f.reshape(-1)].astype(np.float64) if len(t) else None)
-    elif p.suffix.lower() == ".stl":
-        soup_v, soup_t = read_stl(p), None
     else:
         soup_v, soup_t = read_obj(p)
     nf = len(soup_v) // 3
