@@ -109,7 +109,7 @@ def test_layout(generated, task_info):
             np.testing.assert_allclose(np.linalg.norm(poses[:, :, 3:], axis=2), 1.0, atol=1e-6)
             soup = poses[:, objects.index("alphabet_soup_1"), :3]
             assert np.ptp(soup[:, 2]) > 0.05  # the target object is lifted
-            assert np.ptp(poses[:, objects.index("basket_1"), :3]) < 0.05  # the basket stays
+            assert np.ptp(poses[:, objects.index("basket_1"), :3], axis=0).max() < 0.05  # the basket stays
             assert d.attrs["model_file"].lstrip().startswith("<mujoco")
             for cam in ("agentview_rgb", "eye_in_hand_rgb"):
                 img = obs[cam]
