@@ -20,24 +20,13 @@ import numpy as np
 
 from . import env as E
 from .errors import SimError
-from .render_meshes import DEFAULT_MAX_FACES, DEFAULT_MIN_KEEP, RenderMeshes, Store, compiling_with
+from .render_meshes import DEFAULT_MAX_FACES, DEFAULT_MIN_KEEP, RenderMeshes, Store
 
 
 def _build(task, kind, budget):
     np.random.seed(0)
-    if kind is RenderMeshes.ORIGINAL:
-        env, _, _ = E.make_env(task, cameras=True, render_meshes=RenderMeshes.ORIGINAL)
-    else:
-        # make_env takes the default budget; other budgets come through their own store
-        E._libero()
-        with compiling_with(RenderMeshes.SIMPLIFIED, Store(*budget)):
-            from libero.libero.envs import TASK_MAPPING
-
-            info = E.problem_info(task)
-            with E._quiet():
-                env = TASK_MAPPING[info["problem_name"]](**E.env_kwargs_for(task, cameras=True))
-        env.hard_reset = False
-        E._OPEN_ENVS.append(env)
+    store = Store(*budget) if kind is RenderMeshes.SIMPLIFIED else None
+    env, _, _ = E.make_env(task, cameras=True, render_meshes=kind, mesh_store=store)
     E.reset_env(env)
     return env
 

@@ -181,19 +181,19 @@ def problem_info(task):
     return BDDLUtils.get_problem_info(task.bddl_path)
 
 
-def make_env(task, cameras=True, render_meshes=RenderMeshes.SIMPLIFIED):
+def make_env(task, cameras=True, render_meshes=RenderMeshes.SIMPLIFIED, mesh_store=None):
     """Build the robosuite env for a task; returns (env, env_kwargs, problem_info).
 
     `render_meshes` chooses what the cameras draw (render_meshes.py); the physics is
-    LIBERO's either way. Without cameras nothing is drawn and the original model is
-    built."""
+    LIBERO's either way (`mesh_store`: another decimation budget than the default's).
+    Without cameras nothing is drawn and the original model is built."""
     _libero()
     with _quiet():
         from libero.libero.envs import TASK_MAPPING
     info = problem_info(task)
     kwargs = env_kwargs_for(task, cameras=cameras)
     kind = RenderMeshes(render_meshes) if cameras else RenderMeshes.ORIGINAL
-    with compiling_with(kind) as swapped:
+    with compiling_with(kind, mesh_store) as swapped:
         with _quiet():
             env = TASK_MAPPING[info["problem_name"]](**kwargs)
     env.dmpel_render_meshes = kind

@@ -365,10 +365,8 @@ def simplify_xml(xml, store):
                 # the twin is massless: its inertia never matters, and "shell" accepts
                 # the open surfaces decimation can leave
                 twin.set("inertia", "shell")
-                for a in root.iter("asset"):
-                    if mesh in list(a):
-                        a.insert(list(a).index(mesh) + 1, twin)
-                        break
+                holder = parents[mesh]
+                holder.insert(list(holder).index(mesh) + 1, twin)
         if swapped[name] is None:
             continue
         clone = ET.Element("geom", dict(geom.attrib))
@@ -447,12 +445,10 @@ def visual_meshes_in_assets():
     return sorted(out)
 
 
-def prebuild(store=None, jobs=1):
+def prebuild(store=None):
     """Simplify every visual mesh of the asset trees that is over the budget."""
     store = store or Store()
     todo = [p for p in visual_meshes_in_assets() if (face_count(p) or 0) > store.max_faces]
-    built = 0
     for p in todo:
         store.get(p, quiet=True)
-        built += 1
     return store, len(todo)
