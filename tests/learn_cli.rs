@@ -268,6 +268,107 @@ fn baselines_train_only_what_they_should() {
     }
 }
 
+/// PackNet: every task trains only still-free weights and owns a quarter of them after
+/// pruning; biases and norms stay pretrained; task i sees, in any later checkpoint, the
+/// weights it had after its own task, bit for bit (also through the runtime, by slot);
+/// the masks are counted in storage; `--resume` ends where an uninterrupted run ends.
+#[test]
+fn packnet_packs_tasks_into_disjoint_weights() {
+    use dmpel::learn::packnet::{masked_vars, PackNet, SlotWeights};
+    use dmpel::learn::runtime::{PolicyRuntime, RuntimeOptions};
+    let st = setup();
+    let pre = tensors(&st.pretrained, "model.safetensors");
+    let run = st.root.join("run-packnet");
+    let args = ["--packnet-retrain-epochs", "1"];
+    ok(&lifelong("packnet", &run, &args), "packnet");
+    let ck: Vec<HashMap<String, Tensor>> =
+        (0..3).map(|k| tensors(&run.join(format!("task-{k:02}")), "policy.safetensors")).collect();
+    assert!(!ck[2].keys().any(|n| n.contains(".experts.") || n.starts_with("router.")));
+    for (name, t) in &ck[2] {
+        if t.rank() == 1 {
+            assert!(same(t, &pre[name]), "{name} (rank 1) changed");
+        }
+    }
+    let (meta, loaded) = load_lifelong(&run.join("task-02"), &Device::Cpu).expect("load");
+    let masks: Vec<PathBuf> = (0..3).map(|k| run.join("packnet").join(format!("mask-{k:02}.bin"))).collect();
+    let canon: Vec<PathBuf> = masks.iter().map(|m| std::fs::canonicalize(m).expect("mask file")).collect();
+    assert_eq!(meta.packnet_masks, canon);
+    let named = masked_vars(&loaded.varmap).expect("masked");
+    assert!(named.len() > 10 && named.iter().all(|(n, _)| ck[2][n].rank() >= 2), "{} masked tensors", named.len());
+    let pack = PackNet::read(&meta.packnet_masks, &named).expect("masks");
+    let n = pack.elements();
+    let owned: Vec<usize> = (0..3).map(|k| pack.owned(k)).collect();
+    // a quarter of what was free, per tensor (rounded per tensor)
+    let mut free = n;
+    for &o in &owned {
+        assert!((o as f64 - 0.25 * free as f64).abs() <= named.len() as f64, "owned {o} of {free} free");
+        free -= o;
+    }
+    assert_eq!(pack.free(), free);
+    // trainable: the free elements at each task's start
+    let res = read_json(&run.join("results.json"));
+    let trainable: Vec<usize> = res["params"]["trainable"]
+        .as_array()
+        .expect("trainable")
+        .iter()
+        .map(|v| v.as_u64().expect("n") as usize)
+        .collect();
+    assert_eq!(trainable, [n, n - owned[0], n - owned[0] - owned[1]]);
+    // storage: one bit-packed file per task
+    let bytes = std::fs::metadata(&masks[0]).expect("mask").len() as usize;
+    assert!(bytes < n / 8 + 4096, "{bytes} bytes for {n} elements");
+    let storage: Vec<usize> =
+        res["storage_bytes"].as_array().expect("storage").iter().map(|v| v.as_u64().expect("n") as usize).collect();
+    assert_eq!(storage, [bytes, 2 * bytes, 3 * bytes]);
+    // the base was trained: task 0's checkpoint differs from the pretrained weights
+    assert!(named.iter().any(|(name, _)| !same(&ck[0][name], &pre[name])), "nothing trained");
+    // slot k of the last checkpoint is checkpoint k, bit for bit
+    let w = SlotWeights::new(pack, &named, 2).expect("slots");
+    for (k, c) in ck.iter().enumerate() {
+        w.select(k).expect("select");
+        for (name, v) in &named {
+            assert!(same(v.as_tensor(), &c[name]), "slot {k}: {name} differs from task {k}'s checkpoint");
+        }
+    }
+    // the runtime selects by the slot at reset: task-02 at slot 0 acts as task-00 does
+    let manifest = dmpel::learn::data::Manifest::load(&st.manifest).expect("manifest");
+    let file = dmpel::format::reader::PreparedFile::open(&manifest.tasks[0].prepared).expect("prepared");
+    let keys = ["obs/agentview_rgb", "obs/eye_in_hand_rgb", "obs/joint_states", "obs/gripper_states"];
+    let arrays = file.read_episode(0, &keys).expect("episode 0");
+    let (h, wd) = (arrays[0].shape[1], arrays[0].shape[2]);
+    let px = h * wd * 3;
+    let (joint, gripper) = (arrays[2].to_f32(), arrays[3].to_f32());
+    let actions = |ckpt: &str, slot: usize| -> Vec<[f32; 7]> {
+        let mut rt = PolicyRuntime::load(&run.join(ckpt), RuntimeOptions::default()).expect("runtime");
+        rt.reset(TASKS[0], slot).expect("reset");
+        (0..4)
+            .map(|s| {
+                let img = |c: usize| &arrays[c].data[s * px..(s + 1) * px];
+                rt.act(img(0), img(1), h, wd, &joint[s * 7..(s + 1) * 7], &gripper[s * 2..(s + 1) * 2]).expect("act")
+            })
+            .collect()
+    };
+    let bits = |a: &[[f32; 7]]| a.iter().flatten().map(|x| x.to_bits()).collect::<Vec<_>>();
+    assert_eq!(bits(&actions("task-02", 0)), bits(&actions("task-00", 0)), "slot 0 of task-02 is not task-00");
+    assert_ne!(bits(&actions("task-02", 2)), bits(&actions("task-02", 0)), "the slot changes nothing");
+    let mut rt = PolicyRuntime::load(&run.join("task-01"), RuntimeOptions::default()).expect("runtime");
+    assert!(rt.reset(TASKS[0], 2).is_err(), "task-01 has no slot 2");
+    // --resume ends where the uninterrupted run ended, masks included
+    let part = st.root.join("run-packnet-part");
+    let stop = ["--packnet-retrain-epochs", "1", "--stop-after", "1"];
+    ok(&lifelong("packnet", &part, &stop), "packnet first task");
+    ok(&lifelong("packnet", &part, &["--packnet-retrain-epochs", "1", "--resume"]), "packnet resume");
+    let b = tensors(&part.join("task-02"), "policy.safetensors");
+    assert_eq!(ck[2].len(), b.len());
+    for (name, t) in &ck[2] {
+        assert!(same(t, &b[name]), "{name} differs after resume");
+    }
+    for k in 0..3 {
+        let m = format!("packnet/mask-{k:02}.bin");
+        assert_eq!(std::fs::read(run.join(&m)).expect("mask"), std::fs::read(part.join(&m)).expect("mask"), "{m}");
+    }
+}
+
 #[test]
 fn tap_path_reproduces_cached_embeddings_and_trains_experts_in_clip_blocks() {
     let st = setup();

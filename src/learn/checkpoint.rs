@@ -67,6 +67,10 @@ pub struct PolicyMeta {
     /// One-LoRA-set sequential fine-tuning: every coefficient is 1.
     #[serde(default)]
     pub fixed_coefficients: bool,
+    /// PackNet: the mask files of tasks 0, 1, … (absolute paths, in the run folder); the
+    /// runtime shows task i the weights of tasks ≤ i ([`super::packnet`]).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub packnet_masks: Vec<PathBuf>,
     /// The pretrained checkpoint holding the frozen encoders (absolute path) and the
     /// SHA-256 of its weights.
     pub encoder: PathBuf,

@@ -11,6 +11,7 @@
 //! | `er` | as `seqft-full`, each batch joined by 32 stored samples of earlier tasks (a random 20% of each) | – |
 //! | `ewc` | as `seqft-full` plus the online EWC penalty (γ, λ) | – |
 //! | `tail` | a new LoRA set per task on every layer, chosen by the oracle task id | one-hot at the task |
+//! | `packnet` | the still-free elements of every weight matrix; then 25% of them kept, retrained, frozen ([`super::packnet`]); task i evaluated with the elements of tasks ≤ i | – |
 //! | `multitask` | every base weight, all tasks at once (the upper bound) | – |
 //!
 //! Resumption is per task: a run's `last` names the newest finished task folder; every
@@ -32,12 +33,13 @@ use super::checkpoint::{
 use super::data::{cache_batch, samples, shuffle, Batch, Manifest, Sample, Source, TaskData};
 use super::ewc::Ewc;
 use super::gmm::ActionChoice;
+use super::packnet::{self, PackNet, Trains};
 use super::policy::{Policy, SUBMODULES};
 use super::render::RenderMeshes;
 use super::replay::ReplayBuffer;
 use super::rng::SplitMix64;
 use super::router::{top_k_sizes, Router, RouterConfig};
-use super::train::{GradStats, OptimConfig, Trainer};
+use super::train::{ElementMask, GradStats, OptimConfig, Trainer};
 use crate::embed::cache::check_cache;
 use crate::embed::{locate, Encoder, StoreDType};
 
@@ -52,6 +54,7 @@ pub enum Method {
     Er,
     Ewc,
     Tail,
+    Packnet,
     Multitask,
 }
 
@@ -65,6 +68,7 @@ impl Method {
             Method::Er => "er",
             Method::Ewc => "ewc",
             Method::Tail => "tail",
+            Method::Packnet => "packnet",
             Method::Multitask => "multitask",
         }
     }
@@ -72,7 +76,7 @@ impl Method {
     /// Sub-modules whose base weights train.
     fn base_groups(self) -> &'static [usize] {
         match self {
-            Method::SeqftFull | Method::Er | Method::Ewc | Method::Multitask => &[0, 1, 2, 3, 4, 5],
+            Method::SeqftFull | Method::Er | Method::Ewc | Method::Packnet | Method::Multitask => &[0, 1, 2, 3, 4, 5],
             Method::SeqftFrozen => &[2, 3, 4, 5],
             Method::Dmpel | Method::SeqftLora | Method::Tail => &[],
         }
@@ -163,6 +167,12 @@ pub struct LifelongConfig {
     pub er_batch: usize,
     pub ewc_gamma: f64,
     pub ewc_lambda: f64,
+    /// PackNet: the share of a task's free elements it keeps (the paper: 25%).
+    #[serde(default = "packnet_keep")]
+    pub packnet_keep: f64,
+    /// PackNet: epochs of retraining the kept elements after pruning.
+    #[serde(default = "packnet_retrain_epochs")]
+    pub packnet_retrain_epochs: usize,
     /// The tap path: image-tower blocks from this one on train with experts (caches
     /// computed with `--tap-block` the same).
     #[serde(default)]
@@ -196,6 +206,8 @@ impl LifelongConfig {
             er_batch: 32,
             ewc_gamma: 0.9,
             ewc_lambda: 5e4,
+            packnet_keep: packnet::KEEP,
+            packnet_retrain_epochs: packnet_retrain_epochs(),
             tap_block: None,
             seed: 0,
             eval: None,
@@ -206,6 +218,14 @@ impl LifelongConfig {
 
 fn one() -> usize {
     1
+}
+
+fn packnet_keep() -> f64 {
+    packnet::KEEP
+}
+
+fn packnet_retrain_epochs() -> usize {
+    2
 }
 
 /// One pruning: after task `after_task`, experts `removed` of sub-module `group`
@@ -282,6 +302,13 @@ pub struct TaskState {
     pub experts_per_group: Vec<usize>,
     #[serde(default)]
     pub pruned: Vec<PruneEvent>,
+    /// PackNet: mean loss per epoch of retraining the kept elements.
+    #[serde(default)]
+    pub retrain_loss: Vec<f64>,
+    /// What the method stores beyond the policy's weights after this task (PackNet: the
+    /// mask files of every task so far), bytes.
+    #[serde(default)]
+    pub storage_bytes: usize,
     pub wall_s: f64,
 }
 
@@ -528,6 +555,7 @@ pub fn run(opts: &RunOptions, log: &dyn Fn(String)) -> anyhow::Result<PathBuf> {
         router: None,
         oracle: cfg.method == Method::Tail,
         fixed_coefficients: cfg.method == Method::SeqftLora,
+        packnet_masks: Vec::new(),
         encoder: pretrained.clone(),
         encoder_sha256: encoder_sha,
         image_size,
@@ -553,9 +581,15 @@ pub fn run(opts: &RunOptions, log: &dyn Fn(String)) -> anyhow::Result<PathBuf> {
     if start > 0 && cfg.method == Method::Ewc {
         ewc = Ewc::load(task_dir(run, start - 1).join("ewc.safetensors"), cfg.ewc_gamma, cfg.ewc_lambda, &ctx.dev)?;
     }
+    let mut pack = None;
+    if cfg.method == Method::Packnet {
+        let named = packnet::masked_vars(&state.varmap)?;
+        let masks: Vec<PathBuf> = (0..start).map(|k| packnet::mask_path(run, k)).collect();
+        pack = Some(PackNet::read(&masks, &named)?);
+    }
     let end = opts.stop_after.map(|s| s.min(tasks.len())).unwrap_or(tasks.len());
     for slot in start..end {
-        state = learn_task(&ctx, &tasks, slot, state, &mut meta, &mut ewc)?;
+        state = learn_task(&ctx, &tasks, slot, state, &mut meta, &mut ewc, &mut pack)?;
         write_atomic(&run.join("last"), &format!("task-{slot:02}\n"))?;
         write_results(&ctx, &tasks, &opts.manifest)?;
     }
@@ -607,6 +641,7 @@ fn learn_task(
     mut st: Loaded,
     meta: &mut PolicyMeta,
     ewc: &mut Ewc,
+    pack: &mut Option<PackNet>,
 ) -> anyhow::Result<Loaded> {
     let (cfg, log, dev) = (ctx.cfg, ctx.log, &ctx.dev);
     let t0 = Instant::now();
@@ -665,17 +700,31 @@ fn learn_task(
             memory.extend(s);
         }
     }
-    // 3. trainable vars
+    // 3. trainable vars (PackNet: only the free elements of its masked tensors)
     let mut vars: Vec<Var> = Vec::new();
     let trained_base = named_base(&st, method.base_groups())?;
-    vars.extend(trained_base.iter().map(|(_, v)| v.clone()));
+    let mut masks: Vec<ElementMask> = Vec::new();
+    if let Some(p) = pack.as_ref().filter(|_| method == Method::Packnet) {
+        if p.tasks() != slot {
+            bail!("PackNet: {} task masks before task {slot}", p.tasks());
+        }
+        let named = packnet::masked_vars(&st.varmap)?;
+        masks = p.element_masks(&named, Trains::Free)?;
+        vars.extend(named.into_iter().map(|(_, v)| v));
+    } else {
+        vars.extend(trained_base.iter().map(|(_, v)| v.clone()));
+    }
     vars.extend(st.policy.expert_vars());
     if let Some(r) = &st.router {
         vars.extend(r.named_vars().into_iter().map(|(_, v)| v));
     }
-    let trainable: usize = vars.iter().map(|v| v.elem_count()).sum();
+    let trainable: usize = if masks.is_empty() {
+        vars.iter().map(|v| v.elem_count()).sum()
+    } else {
+        masks.iter().map(ElementMask::count).sum::<candle_core::Result<usize>>()?
+    };
     let per_epoch = train.len().div_ceil(cfg.batch);
-    let mut trainer = Trainer::new(vars, cfg.optim.clone(), per_epoch * cfg.epochs)?;
+    let mut trainer = Trainer::new(vars, cfg.optim.clone(), per_epoch * cfg.epochs)?.with_masks(masks)?;
     let mut rng = SplitMix64::new(seed ^ 0x0053_4855);
     let mut drop_rng = SplitMix64::new(seed ^ 0x0044_524f);
     let mut mem_rng = SplitMix64::new(seed ^ 0x004d_454d);
@@ -810,6 +859,24 @@ fn learn_task(
             }
         }
     }
+    // 4c. PackNet: the task's share of the free elements, retrained, then its mask file
+    if let Some(p) = pack.as_mut().filter(|_| method == Method::Packnet) {
+        let named = packnet::masked_vars(&st.varmap)?;
+        let kept = p.prune(&named, cfg.packnet_keep)?;
+        let masks = p.element_masks(&named, Trains::Owned(slot))?;
+        ts.retrain_loss = packnet_retrain(ctx, &st, masks, &train, &refs, &slots, seed)?;
+        p.write_task(slot, &packnet::mask_path(ctx.run, slot))?;
+        let run = std::fs::canonicalize(ctx.run)?;
+        meta.packnet_masks = (0..=slot).map(|k| packnet::mask_path(&run, k)).collect();
+        ts.storage_bytes = (slot + 1) * p.file_bytes()?;
+        log(format!(
+            "  PackNet: kept {kept} of {} elements ({} free), retrain loss {:?}; masks {} bytes",
+            p.elements(),
+            p.free(),
+            ts.retrain_loss,
+            ts.storage_bytes
+        ));
+    }
     // freeze this task's expert (SeqFT-LoRA's is thawed again at the next task)
     for (_, l) in st.policy.lora_layers_mut() {
         l.library.freeze_newest()?;
@@ -923,6 +990,49 @@ fn learn_task(
         ts.wall_s
     ));
     Ok(st)
+}
+
+/// PackNet's retraining after pruning: `packnet_retrain_epochs` passes over the task's
+/// training windows, only the kept elements (`masks`) moving. Mean loss per epoch.
+fn packnet_retrain(
+    ctx: &Ctx,
+    st: &Loaded,
+    masks: Vec<ElementMask>,
+    train: &[Sample],
+    refs: &[&TaskData],
+    slots: &[usize],
+    seed: u64,
+) -> anyhow::Result<Vec<f64>> {
+    let cfg = ctx.cfg;
+    let epochs = cfg.packnet_retrain_epochs;
+    if epochs == 0 || train.is_empty() {
+        return Ok(Vec::new());
+    }
+    let vars: Vec<Var> = masks.iter().map(|m| m.var().clone()).collect();
+    let per_epoch = train.len().div_ceil(cfg.batch);
+    let mut trainer = Trainer::new(vars, cfg.optim.clone(), per_epoch * epochs)?.with_masks(masks)?;
+    let mut order = train.to_vec();
+    let mut rng = SplitMix64::new(seed ^ 0x0050_4b52);
+    let mut drop_rng = SplitMix64::new(seed ^ 0x0050_4b44);
+    let mut losses = Vec::new();
+    for epoch in 1..=epochs {
+        shuffle(&mut order, &mut rng);
+        let mut sum = 0.0;
+        for chunk in order.chunks(cfg.batch) {
+            let b = cache_batch(refs, chunk, slots, &st.policy.cfg, &ctx.dev)?;
+            let out = st.policy.forward(&b.inputs, None, Some(&mut drop_rng))?;
+            let loss = out.nll(&b.actions, &b.mask)?;
+            sum += loss.to_scalar::<f32>()? as f64;
+            trainer.step(&loss)?;
+        }
+        losses.push(sum / per_epoch as f64);
+        (ctx.log)(format!(
+            "  PackNet retrain {epoch}/{epochs} loss {:.4}; {}",
+            sum / per_epoch as f64,
+            trainer.take_grad_stats().summary()
+        ));
+    }
+    Ok(losses)
 }
 
 /// Every parameter: base weights, experts, router.
@@ -1144,6 +1254,9 @@ fn write_results(ctx: &Ctx, all: &[TaskData], manifest: &Manifest) -> anyhow::Re
             })
             .collect::<Vec<_>>()
             .into();
+    }
+    if cfg.method == Method::Packnet {
+        res["storage_bytes"] = states.iter().map(|s| s.storage_bytes).collect::<Vec<_>>().into();
     }
     if cfg.method == Method::Dmpel {
         res["replay_bytes"] = states.iter().map(|s| s.replay_bytes).collect::<Vec<_>>().into();

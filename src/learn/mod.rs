@@ -20,6 +20,7 @@
 //! | [`frozen`] | `frozen_linear`: x·Wᵀ + b whose backward computes no gradient for W, b |
 //! | [`replay`] | the coefficient-replay buffer: f16 inputs, top-k (index, f16) coefficients, saved as MCAP |
 //! | [`ewc`] | online EWC: Fisher accumulation, consolidation, the quadratic penalty, safetensors state |
+//! | [`packnet`] | PackNet: per-element task ownership, pruning by magnitude, bit-packed mask files, each task's view of the weights |
 //! | [`schedule`] | learning-rate schedules (cosine, one-cycle) and gradient-norm clipping |
 //!
 //!
@@ -51,6 +52,7 @@ pub mod lifelong;
 pub mod lora;
 pub mod normalize;
 pub mod ops;
+pub mod packnet;
 pub mod policy;
 pub mod pretrain;
 pub mod probe;

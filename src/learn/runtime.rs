@@ -21,6 +21,7 @@ use candle_core::{Device, Tensor};
 use super::checkpoint::{load_lifelong, load_pretrained, Loaded, PolicyMeta, LIFELONG_FORMAT, POLICY_JSON};
 use super::gmm::ActionChoice;
 use super::lifelong::inference_coefficients;
+use super::packnet::{masked_vars, PackNet, SlotWeights};
 use super::policy::{Inputs, SUBMODULES};
 use super::rng::SplitMix64;
 use crate::embed::preprocess::{Flip, Preprocess};
@@ -68,6 +69,8 @@ pub struct PolicyRuntime {
     /// The standardised router input of the last recomputation of the coefficients.
     router_input: Option<Tensor>,
     rng: SplitMix64,
+    /// PackNet: every task's view of the weights, selected by the slot at `reset`.
+    packnet: Option<SlotWeights>,
 }
 
 fn round_f16(v: &mut [f32]) {
@@ -90,6 +93,7 @@ impl PolicyRuntime {
                 router: None,
                 oracle: false,
                 fixed_coefficients: false,
+                packnet_masks: Vec::new(),
                 encoder: checkpoint_dir.to_path_buf(),
                 encoder_sha256: String::new(),
                 image_size: pc.image_size,
@@ -119,8 +123,17 @@ impl PolicyRuntime {
             bail!("t_syn must be at least 1");
         }
         let rng = SplitMix64::new(opts.seed);
+        let packnet = if meta.packnet_masks.is_empty() {
+            None
+        } else {
+            let named = masked_vars(&loaded.varmap)?;
+            let pack = PackNet::read(&meta.packnet_masks, &named)
+                .with_context(|| format!("the PackNet masks of {}", checkpoint_dir.display()))?;
+            Some(SlotWeights::new(pack, &named, meta.slot)?)
+        };
         Ok(PolicyRuntime {
             rng,
+            packnet,
             meta,
             loaded,
             encoder,
@@ -140,8 +153,12 @@ impl PolicyRuntime {
     }
 
     /// Start an episode: the task instruction (the text the dataset recorded) and the
-    /// lifelong slot (the oracle task id; methods that ignore it accept any).
+    /// lifelong slot (the oracle task id: TAIL's expert, PackNet's weights; methods that
+    /// ignore it accept any).
     pub fn reset(&mut self, instruction: &str, slot: usize) -> anyhow::Result<()> {
+        if let Some(w) = &self.packnet {
+            w.select(slot)?;
+        }
         let (_, mut text) = self.encoder.embed_text(instruction)?;
         if self.meta.cache_dtype == "f16" {
             round_f16(&mut text);

@@ -4,6 +4,10 @@
 //!
 //! The trainer also counts, between two [`Trainer::take_grad_stats`] calls (an epoch),
 //! the gradient norms before clipping and how often clipping fired.
+//!
+//! A var may train only some of its elements ([`ElementMask`], PackNet): the other
+//! elements' gradients are zeroed before clipping and their values put back after every
+//! step (AdamW's decoupled weight decay would move them otherwise), bit for bit.
 
 use candle_core::{Tensor, Var};
 use candle_nn::{AdamW, Optimizer, ParamsAdamW};
@@ -52,10 +56,39 @@ impl GradStats {
     }
 }
 
+/// Which elements of one var train: `trainable` (u8, the var's shape) 1 where the
+/// element trains; the others keep the values the var had when the mask was made.
+pub struct ElementMask {
+    var: Var,
+    trainable: Tensor,
+    fixed: Tensor,
+}
+
+impl ElementMask {
+    /// `trainable`: u8 of the var's shape, 1 = trains.
+    pub fn new(var: Var, trainable: Tensor) -> candle_core::Result<Self> {
+        if trainable.dims() != var.dims() {
+            candle_core::bail!("element mask is {:?}, the var is {:?}", trainable.dims(), var.dims());
+        }
+        let fixed = var.as_tensor().detach().copy()?;
+        Ok(ElementMask { trainable: trainable.to_dtype(candle_core::DType::U8)?, var, fixed })
+    }
+
+    pub fn var(&self) -> &Var {
+        &self.var
+    }
+
+    /// Elements that train.
+    pub fn count(&self) -> candle_core::Result<usize> {
+        Ok(self.trainable.to_dtype(candle_core::DType::U32)?.sum_all()?.to_scalar::<u32>()? as usize)
+    }
+}
+
 /// AdamW over a fixed set of vars with a schedule and clipping.
 pub struct Trainer {
     opt: AdamW,
     vars: Vec<Var>,
+    masks: Vec<ElementMask>,
     cfg: OptimConfig,
     step: usize,
     total: usize,
@@ -72,16 +105,31 @@ impl Trainer {
             weight_decay: cfg.weight_decay,
         };
         let opt = AdamW::new(vars.clone(), params)?;
-        Ok(Trainer { opt, vars, cfg, step: 0, total: total_steps, epoch: GradStats::default() })
+        Ok(Trainer { opt, vars, masks: Vec::new(), cfg, step: 0, total: total_steps, epoch: GradStats::default() })
     }
 
     pub fn parameters(&self) -> usize {
         self.vars.iter().map(|v| v.elem_count()).sum()
     }
 
+    /// Trains only the masked elements of the masks' vars (each must be one of the trainer's).
+    pub fn with_masks(mut self, masks: Vec<ElementMask>) -> candle_core::Result<Self> {
+        if let Some(m) = masks.iter().find(|m| !self.vars.iter().any(|v| v.as_tensor().id() == m.var.as_tensor().id()))
+        {
+            candle_core::bail!("an element mask's var ({:?}) is not one the trainer steps", m.var.dims());
+        }
+        self.masks = masks;
+        Ok(self)
+    }
+
     /// Backward, clip, step. Returns the gradient norm before clipping.
     pub fn step(&mut self, loss: &Tensor) -> candle_core::Result<f64> {
         let mut grads = loss.backward()?;
+        for m in &self.masks {
+            if let Some(g) = grads.remove(m.var.as_tensor()) {
+                grads.insert(m.var.as_tensor(), m.trainable.where_cond(&g, &g.zeros_like()?)?);
+            }
+        }
         let norm = clip_grad_norm(&mut grads, &self.vars, self.cfg.clip)
             .map_err(|e| candle_core::Error::Msg(e.to_string()))?;
         self.opt.set_learning_rate(self.cfg.schedule.lr_at(self.step, self.total, self.cfg.lr));
@@ -89,6 +137,9 @@ impl Trainer {
         e.steps += 1;
         if norm.is_finite() {
             self.opt.step(&grads)?;
+            for m in &self.masks {
+                m.var.set(&m.trainable.where_cond(m.var.as_tensor(), &m.fixed)?)?;
+            }
             let n = (e.steps - e.skipped) as f64;
             e.mean += (norm - e.mean) / n;
             e.max = e.max.max(norm);
@@ -128,5 +179,31 @@ mod tests {
         assert_eq!(tr.take_grad_stats(), GradStats::default());
         tr.step(&(v.as_tensor() * f64::NAN).expect("loss").sum_all().expect("sum")).expect("step");
         assert_eq!(tr.take_grad_stats().skipped, 1);
+    }
+
+    #[test]
+    fn element_masks_keep_the_other_elements_bit_for_bit() {
+        let w = Var::from_tensor(&Tensor::new(&[[1f32, -2.0], [3.0, -0.0]], &Device::Cpu).expect("t")).expect("v");
+        let before: Vec<u32> =
+            w.as_tensor().flatten_all().expect("f").to_vec1::<f32>().expect("v").iter().map(|x| x.to_bits()).collect();
+        let m = Tensor::new(&[[1u8, 0], [0, 0]], &Device::Cpu).expect("m");
+        let mask = ElementMask::new(w.clone(), m).expect("mask");
+        assert_eq!(mask.count().expect("count"), 1);
+        // weight decay 0.1 and a loss on every element: only element 0 may move
+        let cfg = OptimConfig { lr: 0.1, ..Default::default() };
+        let mut tr = Trainer::new(vec![w.clone()], cfg, 5).expect("trainer").with_masks(vec![mask]).expect("masks");
+        for _ in 0..5 {
+            // the clipped norm counts the trained element only: |d/dw0| = 1
+            let n = tr.step(&w.as_tensor().sum_all().expect("sum")).expect("step");
+            assert!((n - 1.0).abs() < 1e-6, "{n}");
+        }
+        let after: Vec<u32> =
+            w.as_tensor().flatten_all().expect("f").to_vec1::<f32>().expect("v").iter().map(|x| x.to_bits()).collect();
+        assert_ne!(after[0], before[0]);
+        assert_eq!(after[1..], before[1..]);
+        let other = Var::from_tensor(&Tensor::new(&[0f32], &Device::Cpu).expect("t")).expect("v");
+        let stray = ElementMask::new(other, Tensor::new(&[1u8], &Device::Cpu).expect("m")).expect("mask");
+        let tr = Trainer::new(vec![w], OptimConfig::default(), 1).expect("trainer");
+        assert!(tr.with_masks(vec![stray]).is_err(), "a mask on a var the trainer does not step");
     }
 }

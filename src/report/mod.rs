@@ -296,6 +296,9 @@ fn run_section(md: &mut String, files: &mut Vec<(PathBuf, String)>, index: usize
             .collect();
         let _ = writeln!(md, "Experts per sub-module after the last task: {}.\n", per.join(", "));
     }
+    if let Some(&bytes) = r.storage_bytes.as_ref().and_then(|b| b.last()) {
+        let _ = writeln!(md, "Stored beyond the weights after the last task: {}.\n", human_bytes(bytes));
+    }
     if r.replay_bytes.is_some() || r.er_bytes.is_some() {
         files.push((dir.join("storage.svg"), plots::storage_bars(r.replay_bytes.as_deref(), r.er_bytes.as_deref())));
         let _ = writeln!(md, "![storage]({})\n", link("storage.svg"));

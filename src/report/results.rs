@@ -2,7 +2,7 @@
 //! loader and the checks that make the numbers safe to plot and to feed to [`metrics`].
 //!
 //! Unknown keys are ignored; the fields a method may not have (`submodules`, `experts`,
-//! `replay_bytes`, `er_bytes`, `activation`, `trajectory`) are optional. A run that is
+//! `replay_bytes`, `er_bytes`, `storage_bytes`, `activation`, `trajectory`) are optional. A run that is
 //! still going (`matrix` shorter than `tasks`) loads as a partial run: its metrics cover
 //! the finished tasks.
 
@@ -23,7 +23,7 @@ pub const FORMAT: &str = "dmpel.results";
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Results {
     pub format: String,
-    /// `dmpel`, `seqft-full`, `seqft-frozen`, `seqft-lora`, `er`, `ewc`, `tail`, `multitask`, …
+    /// `dmpel`, `seqft-full`, `seqft-frozen`, `seqft-lora`, `er`, `ewc`, `tail`, `packnet`, `multitask`, …
     pub method: String,
     pub suite: String,
     /// κ task names in learning order.
@@ -47,6 +47,10 @@ pub struct Results {
     /// What experience replay (20% of the samples) would store after task K (bytes).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub er_bytes: Option<Vec<u64>>,
+    /// What the method stores beyond the policy's weights after task K (PackNet: every
+    /// task's mask so far), bytes.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub storage_bytes: Option<Vec<u64>>,
     /// `activation[K][m][j]`: mean coefficient of expert j of sub-module m on task K's data.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub activation: Option<Vec<Vec<Vec<f64>>>>,
@@ -308,6 +312,9 @@ fn check(r: &Results) -> Checked<usize> {
     }
     if let Some(bytes) = &r.er_bytes {
         count("er_bytes", bytes.len(), finished)?;
+    }
+    if let Some(bytes) = &r.storage_bytes {
+        count("storage_bytes", bytes.len(), finished)?;
     }
     let needs_submodules = r.experts.is_some() || r.activation.is_some() || r.trajectory.is_some();
     let m = match &r.submodules {

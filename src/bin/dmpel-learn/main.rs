@@ -175,6 +175,12 @@ struct LifelongArgs {
     ewc_gamma: f64,
     #[arg(long, default_value_t = 5e4)]
     ewc_lambda: f64,
+    /// PackNet: share of a task's free weights it keeps after the task
+    #[arg(long, default_value_t = 0.25)]
+    packnet_keep: f64,
+    /// PackNet: epochs of retraining the kept weights after pruning
+    #[arg(long, default_value_t = 2)]
+    packnet_retrain_epochs: usize,
     /// The tap path: the image tower's blocks from N on train with experts on q and v,
     /// from caches computed with `cache-embeddings --tap-block N`
     #[arg(long)]
@@ -302,6 +308,11 @@ fn lifelong_cmd(a: LifelongArgs) -> anyhow::Result<PathBuf> {
     c.er_fraction = a.er_fraction;
     c.ewc_gamma = a.ewc_gamma;
     c.ewc_lambda = a.ewc_lambda;
+    if !(0.0..=1.0).contains(&a.packnet_keep) {
+        return Err(UsageError(format!("--packnet-keep {}: must be a share in [0, 1]", a.packnet_keep)).into());
+    }
+    c.packnet_keep = a.packnet_keep;
+    c.packnet_retrain_epochs = a.packnet_retrain_epochs;
     c.tap_block = a.tap_block;
     c.prune_threshold = a.prune_threshold;
     c.prune_every = a.prune_every;
