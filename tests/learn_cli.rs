@@ -613,7 +613,8 @@ fn runtime_on_raw_frames_matches_the_training_path_on_caches() {
             &Device::Cpu,
         )
         .expect("batch");
-        let c = inference_coefficients(&meta, loaded.router.as_ref(), &b.router_input, 0, None).expect("coefficients");
+        let c = inference_coefficients(&meta, loaded.router.as_ref(), None, &b.router_input, 0, None)
+            .expect("coefficients");
         let out = loaded.policy.forward(&b.inputs, c.as_ref(), None).expect("forward");
         let want: Vec<f32> =
             out.action(t - 1, ActionChoice::Mode, None).and_then(|a| Ok(a.flatten_all()?.to_vec1()?)).expect("action");
@@ -744,4 +745,86 @@ fn probe_scores_held_out_demos_and_names_missing_targets() {
     let o = learn(&["probe", "--manifest", s(&st.manifest), "--target", "obs/object_poses", "-o", s(&out)]);
     assert!(!o.status.success());
     assert!(common::stderr(&o).contains("obs/object_poses"), "{}", common::stderr(&o));
+}
+
+/// IsCiL: a LoRA set per task trained as TAIL's (base bit-identical, one new expert per
+/// layer), K-means prototypes per skill in the run folder (counted in storage), and the
+/// runtime retrieving each task's own skill from the context alone (the slot it is given
+/// is ignored); `--resume` ends where an uninterrupted run ends.
+#[test]
+fn iscil_retrieves_each_tasks_skill_without_the_task_id() {
+    use dmpel::learn::data::{cache_batch, samples, Manifest, Source, TaskData};
+    use dmpel::learn::iscil::{context, context_width, Skills, BASES};
+    use dmpel::learn::runtime::{PolicyRuntime, RuntimeOptions};
+    let st = setup();
+    let pre = tensors(&st.pretrained, "model.safetensors");
+    let run = st.root.join("run-iscil");
+    ok(&lifelong("iscil", &run, &[]), "iscil");
+    let t = tensors(&run.join("task-02"), "policy.safetensors");
+    let t0 = tensors(&run.join("task-00"), "policy.safetensors");
+    for (name, v) in &t {
+        if !name.contains(".experts.") {
+            assert!(same(v, &pre[name]), "{name} changed");
+        } else if name.contains(".experts.0.") {
+            assert!(same(v, &t0[name]), "{name} changed after its task");
+        }
+    }
+    assert_eq!(t.keys().filter(|n| n.starts_with("head.l1.experts.") && n.ends_with(".a")).count(), 3);
+    let set: usize = t.iter().filter(|(n, _)| n.contains(".experts.0.")).map(|(_, v)| v.elem_count()).sum();
+    let res = read_json(&run.join("results.json"));
+    let trainable: Vec<u64> =
+        res["params"]["trainable"].as_array().expect("t").iter().map(|v| v.as_u64().expect("n")).collect();
+    assert_eq!(trainable, [set as u64; 3], "one LoRA set trains per task");
+    // prototypes: one file per task, counted in storage
+    let (meta, _) = load_lifelong(&run.join("task-02"), &Device::Cpu).expect("load");
+    assert!(!meta.oracle);
+    assert_eq!(meta.iscil_prototypes.len(), 3);
+    let width = context_width(&meta.policy);
+    let sizes: Vec<u64> = meta.iscil_prototypes.iter().map(|p| std::fs::metadata(p).expect("file").len()).collect();
+    let storage: Vec<u64> =
+        res["storage_bytes"].as_array().expect("s").iter().map(|v| v.as_u64().expect("n")).collect();
+    assert_eq!(storage, [sizes[0], sizes[0] + sizes[1], sizes.iter().sum()]);
+    let skills = Skills::read(&meta.iscil_prototypes, width).expect("skills");
+    assert_eq!(skills.len(), 3);
+    // every task's training windows retrieve its own skill
+    let manifest = Manifest::load(&st.manifest).expect("manifest");
+    for k in 0..3 {
+        let task = TaskData::load(&manifest.tasks[k], &meta.policy, Source::Cache).expect("task");
+        let s = samples(0, &task, None);
+        let b = cache_batch(&[&task], &s, &[k], &meta.policy, &Device::Cpu).expect("batch");
+        let got = skills.retrieve(&context(&b.router_input, &meta.policy).expect("context")).expect("retrieve");
+        let right = got.iter().filter(|&&g| g == k).count();
+        assert!(right * 10 >= got.len() * 9, "task {k}: {right} of {} windows retrieve its skill", got.len());
+        let p = candle_core::safetensors::load(&meta.iscil_prototypes[k], &Device::Cpu).expect("protos");
+        assert_eq!(p["prototypes"].dims(), [BASES, width], "task {k}: more than {BASES} training windows");
+    }
+    // the runtime retrieves from frames alone: task 1's episode, slot 0 given
+    let file = dmpel::format::reader::PreparedFile::open(&manifest.tasks[1].prepared).expect("prepared");
+    let keys = ["obs/agentview_rgb", "obs/eye_in_hand_rgb", "obs/joint_states", "obs/gripper_states"];
+    let arrays = file.read_episode(0, &keys).expect("episode 0");
+    let (h, w) = (arrays[0].shape[1], arrays[0].shape[2]);
+    let px = h * w * 3;
+    let (joint, gripper) = (arrays[2].to_f32(), arrays[3].to_f32());
+    let mut rt = PolicyRuntime::load(&run.join("task-02"), RuntimeOptions::default()).expect("runtime");
+    rt.reset(TASKS[1], 0).expect("reset");
+    for s in 0..4 {
+        let img = |c: usize| &arrays[c].data[s * px..(s + 1) * px];
+        rt.act(img(0), img(1), h, w, &joint[s * 7..(s + 1) * 7], &gripper[s * 2..(s + 1) * 2]).expect("act");
+        let c = rt.last_coefficients().expect("coefficients");
+        let want: Vec<f32> = (0..6 * 3).map(|i| if i % 3 == 1 { 1.0 } else { 0.0 }).collect();
+        assert_eq!(c, want, "step {s}: not one-hot at skill 1");
+    }
+    // --resume ends where the uninterrupted run ended, prototypes included
+    let part = st.root.join("run-iscil-part");
+    ok(&lifelong("iscil", &part, &["--stop-after", "1"]), "iscil first task");
+    ok(&lifelong("iscil", &part, &["--resume"]), "iscil resume");
+    let b = tensors(&part.join("task-02"), "policy.safetensors");
+    assert_eq!(t.len(), b.len());
+    for (name, v) in &t {
+        assert!(same(v, &b[name]), "{name} differs after resume");
+    }
+    for k in 0..3 {
+        let f = format!("iscil/prototypes-{k:02}.safetensors");
+        assert_eq!(std::fs::read(run.join(&f)).expect("file"), std::fs::read(part.join(&f)).expect("file"), "{f}");
+    }
 }

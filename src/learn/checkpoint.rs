@@ -71,6 +71,10 @@ pub struct PolicyMeta {
     /// runtime shows task i the weights of tasks ≤ i ([`super::packnet`]).
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub packnet_masks: Vec<PathBuf>,
+    /// IsCiL: the prototype files of skills 0, 1, … (absolute paths, in the run folder);
+    /// the runtime retrieves the skill of the nearest prototype ([`super::iscil`]).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub iscil_prototypes: Vec<PathBuf>,
     /// The pretrained checkpoint holding the frozen encoders (absolute path) and the
     /// SHA-256 of its weights.
     pub encoder: PathBuf,

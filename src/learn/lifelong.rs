@@ -11,6 +11,7 @@
 //! | `er` | as `seqft-full`, each batch joined by 32 stored samples of earlier tasks (a random 20% of each) | – |
 //! | `ewc` | as `seqft-full` plus the online EWC penalty (γ, λ) | – |
 //! | `tail` | a new LoRA set per task on every layer, chosen by the oracle task id | one-hot at the task |
+//! | `iscil` | as `tail` (a LoRA set per task, one-hot at the task), then 20 K-means prototypes of the task's context embeddings ([`super::iscil`]) | one-hot at the skill of the nearest prototype (no task id) |
 //! | `packnet` | the still-free elements of every weight matrix; then 25% of them kept, retrained, frozen ([`super::packnet`]); task i evaluated with the elements of tasks ≤ i | – |
 //! | `multitask` | every base weight, all tasks at once (the upper bound) | – |
 //!
@@ -33,6 +34,7 @@ use super::checkpoint::{
 use super::data::{cache_batch, samples, shuffle, Batch, Manifest, Sample, Source, TaskData};
 use super::ewc::Ewc;
 use super::gmm::ActionChoice;
+use super::iscil::{self, Skills};
 use super::packnet::{self, PackNet, Trains};
 use super::policy::{Policy, SUBMODULES};
 use super::render::RenderMeshes;
@@ -54,6 +56,7 @@ pub enum Method {
     Er,
     Ewc,
     Tail,
+    Iscil,
     Packnet,
     Multitask,
 }
@@ -68,6 +71,7 @@ impl Method {
             Method::Er => "er",
             Method::Ewc => "ewc",
             Method::Tail => "tail",
+            Method::Iscil => "iscil",
             Method::Packnet => "packnet",
             Method::Multitask => "multitask",
         }
@@ -78,12 +82,12 @@ impl Method {
         match self {
             Method::SeqftFull | Method::Er | Method::Ewc | Method::Packnet | Method::Multitask => &[0, 1, 2, 3, 4, 5],
             Method::SeqftFrozen => &[2, 3, 4, 5],
-            Method::Dmpel | Method::SeqftLora | Method::Tail => &[],
+            Method::Dmpel | Method::SeqftLora | Method::Tail | Method::Iscil => &[],
         }
     }
 
     fn uses_experts(self) -> bool {
-        matches!(self, Method::Dmpel | Method::SeqftLora | Method::Tail)
+        matches!(self, Method::Dmpel | Method::SeqftLora | Method::Tail | Method::Iscil)
     }
 }
 
@@ -306,7 +310,7 @@ pub struct TaskState {
     #[serde(default)]
     pub retrain_loss: Vec<f64>,
     /// What the method stores beyond the policy's weights after this task (PackNet: the
-    /// mask files of every task so far), bytes.
+    /// mask files of every task so far; IsCiL: the prototype files), bytes.
     #[serde(default)]
     pub storage_bytes: usize,
     pub wall_s: f64,
@@ -338,26 +342,32 @@ fn coefficients(
             Ok((Some(train), Some(clean)))
         }
         Method::SeqftLora => Ok((Some(Tensor::ones((b, SUBMODULES.len() * d), DType::F32, dev)?), None)),
-        Method::Tail => {
-            let mut v = vec![0f32; b * SUBMODULES.len() * d];
-            for (i, &slot) in batch.slots.iter().enumerate() {
-                if slot >= d {
-                    bail!("TAIL: task slot {slot} has no expert (the library has {d})");
-                }
-                for g in 0..SUBMODULES.len() {
-                    v[i * SUBMODULES.len() * d + g * d + slot] = 1.0;
-                }
-            }
-            Ok((Some(Tensor::from_vec(v, (b, SUBMODULES.len() * d), dev)?), None))
-        }
+        Method::Tail | Method::Iscil => Ok((Some(one_hot(&batch.slots, d, dev)?), None)),
         _ => Ok((None, None)),
     }
 }
 
-/// Coefficients for inference (the runtime): the same rules without dropout.
+/// Coefficients (B, M·D) one-hot at each sample's expert `experts[i]` in every sub-module.
+fn one_hot(experts: &[usize], d: usize, dev: &Device) -> anyhow::Result<Tensor> {
+    let m = SUBMODULES.len();
+    let mut v = vec![0f32; experts.len() * m * d];
+    for (i, &e) in experts.iter().enumerate() {
+        if e >= d {
+            bail!("task slot {e} has no expert (the library has {d})");
+        }
+        for g in 0..m {
+            v[i * m * d + g * d + e] = 1.0;
+        }
+    }
+    Ok(Tensor::from_vec(v, (experts.len(), m * d), dev)?)
+}
+
+/// Coefficients for inference (the runtime): the same rules without dropout; IsCiL's
+/// from the skill retrieved by `skills` (the checkpoint's prototypes).
 pub fn inference_coefficients(
     meta: &PolicyMeta,
     router: Option<&Router>,
+    skills: Option<&Skills>,
     r: &Tensor,
     slot: usize,
     top_k: Option<usize>,
@@ -367,15 +377,11 @@ pub fn inference_coefficients(
         return Ok(None);
     }
     let m = SUBMODULES.len();
+    if let Some(s) = skills {
+        return Ok(Some(one_hot(&s.retrieve(&iscil::context(r, &meta.policy)?)?, d, r.device())?));
+    }
     if meta.oracle {
-        if slot >= d {
-            bail!("task slot {slot} has no expert (the library has {d})");
-        }
-        let mut v = vec![0f32; m * d];
-        for g in 0..m {
-            v[g * d + slot] = 1.0;
-        }
-        return Ok(Some(Tensor::from_vec(v, (1, m * d), r.device())?));
+        return Ok(Some(one_hot(&[slot], d, r.device())?));
     }
     if meta.fixed_coefficients {
         return Ok(Some(Tensor::ones((1, m * d), DType::F32, r.device())?));
@@ -556,6 +562,7 @@ pub fn run(opts: &RunOptions, log: &dyn Fn(String)) -> anyhow::Result<PathBuf> {
         oracle: cfg.method == Method::Tail,
         fixed_coefficients: cfg.method == Method::SeqftLora,
         packnet_masks: Vec::new(),
+        iscil_prototypes: Vec::new(),
         encoder: pretrained.clone(),
         encoder_sha256: encoder_sha,
         image_size,
@@ -652,7 +659,7 @@ fn learn_task(
     // 1. experts and router
     st.policy.set_base_trainable(method.base_groups());
     match method {
-        Method::Dmpel | Method::Tail => st.policy.add_experts(seed)?,
+        Method::Dmpel | Method::Tail | Method::Iscil => st.policy.add_experts(seed)?,
         Method::SeqftLora => {
             if st.policy.experts() == 0 {
                 st.policy.add_experts(seed)?;
@@ -700,6 +707,28 @@ fn learn_task(
             memory.extend(s);
         }
     }
+    // 2b. IsCiL: the new skill's prototypes, from the contexts of the task's training
+    // windows (frozen embeddings: known before training, so every epoch's checkpoint retrieves)
+    let storage = if method == Method::Iscil {
+        let mut contexts = Vec::new();
+        for chunk in train.chunks(cfg.batch) {
+            let b = cache_batch(&refs, chunk, &slots, &st.policy.cfg, dev)?;
+            contexts.push(iscil::context(&b.router_input, &st.policy.cfg)?);
+        }
+        let protos = iscil::prototypes(&Tensor::cat(&contexts, 0)?, seed ^ 0x4953_4349)?;
+        iscil::write_prototypes(&protos, &iscil::prototypes_path(ctx.run, slot))?;
+        let run = std::fs::canonicalize(ctx.run)?;
+        meta.iscil_prototypes = (0..=slot).map(|k| iscil::prototypes_path(&run, k)).collect();
+        let bytes = meta
+            .iscil_prototypes
+            .iter()
+            .map(|p| std::fs::metadata(p).map(|m| m.len() as usize))
+            .sum::<std::io::Result<usize>>()?;
+        log(format!("  IsCiL: {} prototypes of the skill, {bytes} bytes of prototypes", protos.dim(0)?));
+        bytes
+    } else {
+        0
+    };
     // 3. trainable vars (PackNet: only the free elements of its masked tensors)
     let mut vars: Vec<Var> = Vec::new();
     let trained_base = named_base(&st, method.base_groups())?;
@@ -736,7 +765,8 @@ fn learn_task(
     let mut c_count = 0usize;
     let tmp = ctx.run.join(format!(".task-{slot:02}.epochs"));
     let _ = std::fs::remove_dir_all(&tmp);
-    let mut ts = TaskState { slot, epochs: cfg.epochs, trainable, experts: d, ..Default::default() };
+    let mut ts =
+        TaskState { slot, epochs: cfg.epochs, trainable, experts: d, storage_bytes: storage, ..Default::default() };
     let mut best: Option<(f64, usize)> = None; // (score, epoch); higher is better
     let sel_eval = cfg.eval.clone().filter(|_| cfg.selection == Selection::ClosedLoop);
     let mut selection_log = Vec::new();
@@ -1255,7 +1285,7 @@ fn write_results(ctx: &Ctx, all: &[TaskData], manifest: &Manifest) -> anyhow::Re
             .collect::<Vec<_>>()
             .into();
     }
-    if cfg.method == Method::Packnet {
+    if matches!(cfg.method, Method::Packnet | Method::Iscil) {
         res["storage_bytes"] = states.iter().map(|s| s.storage_bytes).collect::<Vec<_>>().into();
     }
     if cfg.method == Method::Dmpel {

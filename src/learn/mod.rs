@@ -20,6 +20,7 @@
 //! | [`frozen`] | `frozen_linear`: x·Wᵀ + b whose backward computes no gradient for W, b |
 //! | [`replay`] | the coefficient-replay buffer: f16 inputs, top-k (index, f16) coefficients, saved as MCAP |
 //! | [`ewc`] | online EWC: Fisher accumulation, consolidation, the quadratic penalty, safetensors state |
+//! | [`iscil`] | IsCiL's retrieval: seeded K-means prototypes (faer) of each skill's context embeddings, nearest-prototype skill per step |
 //! | [`packnet`] | PackNet: per-element task ownership, pruning by magnitude, bit-packed mask files, each task's view of the weights |
 //! | [`schedule`] | learning-rate schedules (cosine, one-cycle) and gradient-norm clipping |
 //!
@@ -48,6 +49,7 @@ pub mod ewc;
 pub mod film;
 pub mod frozen;
 pub mod gmm;
+pub mod iscil;
 pub mod lifelong;
 pub mod lora;
 pub mod normalize;

@@ -20,6 +20,7 @@ use candle_core::{Device, Tensor};
 
 use super::checkpoint::{load_lifelong, load_pretrained, Loaded, PolicyMeta, LIFELONG_FORMAT, POLICY_JSON};
 use super::gmm::ActionChoice;
+use super::iscil::{context_width, Skills};
 use super::lifelong::inference_coefficients;
 use super::packnet::{masked_vars, PackNet, SlotWeights};
 use super::policy::{Inputs, SUBMODULES};
@@ -71,6 +72,8 @@ pub struct PolicyRuntime {
     rng: SplitMix64,
     /// PackNet: every task's view of the weights, selected by the slot at `reset`.
     packnet: Option<SlotWeights>,
+    /// IsCiL: every skill's prototypes, to retrieve the skill from the context.
+    skills: Option<Skills>,
 }
 
 fn round_f16(v: &mut [f32]) {
@@ -94,6 +97,7 @@ impl PolicyRuntime {
                 oracle: false,
                 fixed_coefficients: false,
                 packnet_masks: Vec::new(),
+                iscil_prototypes: Vec::new(),
                 encoder: checkpoint_dir.to_path_buf(),
                 encoder_sha256: String::new(),
                 image_size: pc.image_size,
@@ -131,9 +135,15 @@ impl PolicyRuntime {
                 .with_context(|| format!("the PackNet masks of {}", checkpoint_dir.display()))?;
             Some(SlotWeights::new(pack, &named, meta.slot)?)
         };
+        let skills = if meta.iscil_prototypes.is_empty() {
+            None
+        } else {
+            Some(Skills::read(&meta.iscil_prototypes, context_width(&meta.policy))?)
+        };
         Ok(PolicyRuntime {
             rng,
             packnet,
+            skills,
             meta,
             loaded,
             encoder,
@@ -269,8 +279,14 @@ impl PolicyRuntime {
         if self.steps.is_multiple_of(self.opts.t_syn) || self.coefficients.is_none() {
             let mask = Tensor::ones((1, t), candle_core::DType::F32, dev)?;
             let r = inputs.router_input(&mask, &self.loaded.policy.norm)?;
-            self.coefficients =
-                inference_coefficients(&self.meta, self.loaded.router.as_ref(), &r, self.slot, self.opts.top_k)?;
+            self.coefficients = inference_coefficients(
+                &self.meta,
+                self.loaded.router.as_ref(),
+                self.skills.as_ref(),
+                &r,
+                self.slot,
+                self.opts.top_k,
+            )?;
             self.router_input = Some(r);
         }
         let out = self.loaded.policy.forward(&inputs, self.coefficients.as_ref(), None)?;

@@ -170,6 +170,20 @@ fn comparison_table(md: &mut String, runs: &[Run], members: &[usize]) {
     );
 }
 
+/// What a reader of a method's numbers must know about it: which variant ran, whether it
+/// was given the task id at evaluation.
+fn method_note(method: &str) -> Option<&'static str> {
+    match method {
+        "tail" => Some(
+            "TAIL with per-task LoRA sets in fusion, state encoder and head (the paper's TAIL fine-tunes \
+             full per-task copies of them); given the task id at evaluation",
+        ),
+        "packnet" => Some("given the task id at evaluation (task i runs with the weights of tasks ≤ i)"),
+        "iscil" => Some("not given the task id: each step's skill is the nearest K-means prototype's"),
+        _ => None,
+    }
+}
+
 fn run_section(md: &mut String, files: &mut Vec<(PathBuf, String)>, index: usize, run: &Run, slug: &str) {
     let r = &run.results;
     let sel = &r.selection;
@@ -186,6 +200,9 @@ fn run_section(md: &mut String, files: &mut Vec<(PathBuf, String)>, index: usize
         );
     } else {
         let _ = writeln!(md, "- tasks: {}", r.tasks.len());
+    }
+    if let Some(note) = method_note(&r.method) {
+        let _ = writeln!(md, "- method: {note}");
     }
     let epochs: Vec<String> = sel.epochs.iter().map(u32::to_string).collect();
     let episodes = match sel.source {

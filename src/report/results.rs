@@ -48,7 +48,7 @@ pub struct Results {
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub er_bytes: Option<Vec<u64>>,
     /// What the method stores beyond the policy's weights after task K (PackNet: every
-    /// task's mask so far), bytes.
+    /// task's mask so far; IsCiL: every skill's prototypes), bytes.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub storage_bytes: Option<Vec<u64>>,
     /// `activation[K][m][j]`: mean coefficient of expert j of sub-module m on task K's data.
