@@ -828,3 +828,89 @@ fn iscil_retrieves_each_tasks_skill_without_the_task_id() {
         assert_eq!(std::fs::read(run.join(&f)).expect("file"), std::fs::read(part.join(&f)).expect("file"), "{f}");
     }
 }
+
+/// TAIL as the paper defines it: per task a LoRA set in vision, text and temporal only,
+/// and a full copy of state, fusion and head fine-tuned from the pretrained weights, one
+/// file per task (counted in storage); task i runs with copy i and expert i, also in a
+/// later checkpoint through the runtime; `--resume` ends where an uninterrupted run ends.
+#[test]
+fn tail_paper_keeps_a_full_copy_of_state_fusion_and_head_per_task() {
+    use dmpel::learn::runtime::{PolicyRuntime, RuntimeOptions};
+    let st = setup();
+    let pre = tensors(&st.pretrained, "model.safetensors");
+    let run = st.root.join("run-tail-paper");
+    ok(&lifelong("tail-paper", &run, &[]), "tail-paper");
+    let ck: Vec<HashMap<String, Tensor>> =
+        (0..3).map(|k| tensors(&run.join(format!("task-{k:02}")), "policy.safetensors")).collect();
+    let copied = |n: &str| ["state.", "fusion.", "head."].iter().any(|p| n.starts_with(p));
+    let experts = |prefix: &str| ck[2].keys().filter(|n| n.starts_with(prefix) && n.ends_with(".a")).count();
+    assert_eq!(experts("head."), 0, "head has LoRA experts");
+    assert_eq!(experts("state."), 0, "state has LoRA experts");
+    assert_eq!(experts("fusion."), 0, "fusion has LoRA experts");
+    assert_eq!(experts("temporal.layers.0.attn.q."), 3);
+    assert_eq!(experts("text.proj."), 3);
+    for (name, t) in &ck[2] {
+        if !name.contains(".experts.") && !copied(name) {
+            assert!(same(t, &pre[name]), "{name} changed");
+        }
+    }
+    for (k, c) in ck.iter().enumerate() {
+        assert!(c.iter().any(|(n, t)| copied(n) && !same(t, &pre[n])), "task {k}: state, fusion, head not trained");
+    }
+    // one file per task with that task's copy, bit for bit
+    let files: Vec<PathBuf> = (0..3).map(|k| run.join("tail").join(format!("copy-{k:02}.safetensors"))).collect();
+    for (k, f) in files.iter().enumerate() {
+        let copy = candle_core::safetensors::load(f, &Device::Cpu).expect("copy");
+        assert_eq!(copy.len(), ck[k].keys().filter(|n| copied(n) && !n.contains(".experts.")).count());
+        for (name, t) in &copy {
+            assert!(same(t, &ck[k][name]), "copy {k}: {name} is not task {k}'s");
+        }
+    }
+    let res = read_json(&run.join("results.json"));
+    let sizes: Vec<u64> = files.iter().map(|f| std::fs::metadata(f).expect("file").len()).collect();
+    let storage: Vec<u64> =
+        res["storage_bytes"].as_array().expect("s").iter().map(|v| v.as_u64().expect("n")).collect();
+    assert_eq!(storage, [sizes[0], sizes[0] + sizes[1], sizes.iter().sum()]);
+    // trainable: the copied sub-modules plus one LoRA set
+    let copy_n: usize =
+        ck[2].iter().filter(|(n, _)| copied(n) && !n.contains(".experts.")).map(|(_, t)| t.elem_count()).sum();
+    let set: usize = ck[2].iter().filter(|(n, _)| n.contains(".experts.0.")).map(|(_, t)| t.elem_count()).sum();
+    let trainable: Vec<u64> =
+        res["params"]["trainable"].as_array().expect("t").iter().map(|v| v.as_u64().expect("n")).collect();
+    assert_eq!(trainable, [(copy_n + set) as u64; 3]);
+    // the runtime: task-02 at slot 0 acts as task-00 does
+    let manifest = dmpel::learn::data::Manifest::load(&st.manifest).expect("manifest");
+    let file = dmpel::format::reader::PreparedFile::open(&manifest.tasks[0].prepared).expect("prepared");
+    let keys = ["obs/agentview_rgb", "obs/eye_in_hand_rgb", "obs/joint_states", "obs/gripper_states"];
+    let arrays = file.read_episode(0, &keys).expect("episode 0");
+    let (h, w) = (arrays[0].shape[1], arrays[0].shape[2]);
+    let px = h * w * 3;
+    let (joint, gripper) = (arrays[2].to_f32(), arrays[3].to_f32());
+    let actions = |ckpt: &str, slot: usize| -> Vec<f32> {
+        let mut rt = PolicyRuntime::load(&run.join(ckpt), RuntimeOptions::default()).expect("runtime");
+        rt.reset(TASKS[0], slot).expect("reset");
+        (0..4)
+            .flat_map(|s| {
+                let img = |c: usize| &arrays[c].data[s * px..(s + 1) * px];
+                rt.act(img(0), img(1), h, w, &joint[s * 7..(s + 1) * 7], &gripper[s * 2..(s + 1) * 2]).expect("act")
+            })
+            .collect()
+    };
+    let (a0, a2) = (actions("task-02", 0), actions("task-00", 0));
+    assert!(max_diff(&a0, &a2) < 1e-5, "slot 0 of task-02 acts unlike task-00 by {}", max_diff(&a0, &a2));
+    assert!(max_diff(&actions("task-02", 2), &a0) > 1e-6, "the slot changes nothing");
+    // --resume ends where the uninterrupted run ended, copies included
+    let part = st.root.join("run-tail-paper-part");
+    ok(&lifelong("tail-paper", &part, &["--stop-after", "1"]), "tail-paper first task");
+    ok(&lifelong("tail-paper", &part, &["--resume"]), "tail-paper resume");
+    let b = tensors(&part.join("task-02"), "policy.safetensors");
+    assert_eq!(ck[2].len(), b.len());
+    for (name, t) in &ck[2] {
+        assert!(same(t, &b[name]), "{name} differs after resume");
+    }
+    for k in 0..3 {
+        let f = format!("tail/copy-{k:02}.safetensors");
+        let (x, y) = (tensors(&run, &f), tensors(&part, &f));
+        assert!(x.len() == y.len() && x.iter().all(|(n, t)| same(t, &y[n])), "{f} differs after resume");
+    }
+}

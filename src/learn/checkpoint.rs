@@ -75,6 +75,11 @@ pub struct PolicyMeta {
     /// the runtime retrieves the skill of the nearest prototype ([`super::iscil`]).
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub iscil_prototypes: Vec<PathBuf>,
+    /// TAIL as the paper defines it: the full copies of state encoder, fusion and head
+    /// of tasks 0, 1, … (absolute paths, in the run folder); the runtime loads the slot's
+    /// ([`super::tail`]).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub tail_copies: Vec<PathBuf>,
     /// The pretrained checkpoint holding the frozen encoders (absolute path) and the
     /// SHA-256 of its weights.
     pub encoder: PathBuf,

@@ -11,6 +11,7 @@
 //! | `er` | as `seqft-full`, each batch joined by 32 stored samples of earlier tasks (a random 20% of each) | – |
 //! | `ewc` | as `seqft-full` plus the online EWC penalty (γ, λ) | – |
 //! | `tail` | a new LoRA set per task on every layer, chosen by the oracle task id | one-hot at the task |
+//! | `tail-paper` | TAIL as the paper defines it: a new LoRA set per task in vision, text, temporal, and a full copy of state, fusion, head per task ([`super::tail`]) | one-hot at the task |
 //! | `iscil` | as `tail` (a LoRA set per task, one-hot at the task), then 20 K-means prototypes of the task's context embeddings ([`super::iscil`]) | one-hot at the skill of the nearest prototype (no task id) |
 //! | `packnet` | the still-free elements of every weight matrix; then 25% of them kept, retrained, frozen ([`super::packnet`]); task i evaluated with the elements of tasks ≤ i | – |
 //! | `multitask` | every base weight, all tasks at once (the upper bound) | – |
@@ -41,6 +42,7 @@ use super::render::RenderMeshes;
 use super::replay::ReplayBuffer;
 use super::rng::SplitMix64;
 use super::router::{top_k_sizes, Router, RouterConfig};
+use super::tail;
 use super::train::{ElementMask, GradStats, OptimConfig, Trainer};
 use crate::embed::cache::check_cache;
 use crate::embed::{locate, Encoder, StoreDType};
@@ -56,6 +58,7 @@ pub enum Method {
     Er,
     Ewc,
     Tail,
+    TailPaper,
     Iscil,
     Packnet,
     Multitask,
@@ -71,6 +74,7 @@ impl Method {
             Method::Er => "er",
             Method::Ewc => "ewc",
             Method::Tail => "tail",
+            Method::TailPaper => "tail-paper",
             Method::Iscil => "iscil",
             Method::Packnet => "packnet",
             Method::Multitask => "multitask",
@@ -82,12 +86,13 @@ impl Method {
         match self {
             Method::SeqftFull | Method::Er | Method::Ewc | Method::Packnet | Method::Multitask => &[0, 1, 2, 3, 4, 5],
             Method::SeqftFrozen => &[2, 3, 4, 5],
+            Method::TailPaper => &tail::COPIED,
             Method::Dmpel | Method::SeqftLora | Method::Tail | Method::Iscil => &[],
         }
     }
 
     fn uses_experts(self) -> bool {
-        matches!(self, Method::Dmpel | Method::SeqftLora | Method::Tail | Method::Iscil)
+        matches!(self, Method::Dmpel | Method::SeqftLora | Method::Tail | Method::TailPaper | Method::Iscil)
     }
 }
 
@@ -310,7 +315,8 @@ pub struct TaskState {
     #[serde(default)]
     pub retrain_loss: Vec<f64>,
     /// What the method stores beyond the policy's weights after this task (PackNet: the
-    /// mask files of every task so far; IsCiL: the prototype files), bytes.
+    /// mask files of every task so far; IsCiL: the prototype files; tail-paper: every
+    /// task's copy of state, fusion and head), bytes.
     #[serde(default)]
     pub storage_bytes: usize,
     pub wall_s: f64,
@@ -342,7 +348,7 @@ fn coefficients(
             Ok((Some(train), Some(clean)))
         }
         Method::SeqftLora => Ok((Some(Tensor::ones((b, SUBMODULES.len() * d), DType::F32, dev)?), None)),
-        Method::Tail | Method::Iscil => Ok((Some(one_hot(&batch.slots, d, dev)?), None)),
+        Method::Tail | Method::TailPaper | Method::Iscil => Ok((Some(one_hot(&batch.slots, d, dev)?), None)),
         _ => Ok((None, None)),
     }
 }
@@ -559,10 +565,11 @@ pub fn run(opts: &RunOptions, log: &dyn Fn(String)) -> anyhow::Result<PathBuf> {
         experts: 0,
         experts_per_group: Vec::new(),
         router: None,
-        oracle: cfg.method == Method::Tail,
+        oracle: matches!(cfg.method, Method::Tail | Method::TailPaper),
         fixed_coefficients: cfg.method == Method::SeqftLora,
         packnet_masks: Vec::new(),
         iscil_prototypes: Vec::new(),
+        tail_copies: Vec::new(),
         encoder: pretrained.clone(),
         encoder_sha256: encoder_sha,
         image_size,
@@ -660,6 +667,14 @@ fn learn_task(
     st.policy.set_base_trainable(method.base_groups());
     match method {
         Method::Dmpel | Method::Tail | Method::Iscil => st.policy.add_experts(seed)?,
+        Method::TailPaper => {
+            st.policy.add_experts_in(&tail::ADAPTED, seed)?;
+            // this task's copy of state, fusion and head starts from the pretrained weights
+            let w = meta.encoder.join(crate::embed::WEIGHTS_FILE);
+            let pre =
+                candle_core::safetensors::load(&w, dev).with_context(|| format!("{}: cannot read", w.display()))?;
+            tail::set_vars(&tail::copied_vars(&st.varmap)?, &pre, &w)?;
+        }
         Method::SeqftLora => {
             if st.policy.experts() == 0 {
                 st.policy.add_experts(seed)?;
@@ -888,6 +903,17 @@ fn learn_task(
                 }
             }
         }
+    }
+    // 4b'. TAIL (the paper's): the task's copy of state, fusion and head, from the kept epoch
+    if method == Method::TailPaper {
+        tail::write_copy(&tail::copied_vars(&st.varmap)?, &tail::copy_path(ctx.run, slot))?;
+        let run = std::fs::canonicalize(ctx.run)?;
+        meta.tail_copies = (0..=slot).map(|k| tail::copy_path(&run, k)).collect();
+        ts.storage_bytes = meta
+            .tail_copies
+            .iter()
+            .map(|p| std::fs::metadata(p).map(|m| m.len() as usize))
+            .sum::<std::io::Result<usize>>()?;
     }
     // 4c. PackNet: the task's share of the free elements, retrained, then its mask file
     if let Some(p) = pack.as_mut().filter(|_| method == Method::Packnet) {
@@ -1285,7 +1311,7 @@ fn write_results(ctx: &Ctx, all: &[TaskData], manifest: &Manifest) -> anyhow::Re
             .collect::<Vec<_>>()
             .into();
     }
-    if matches!(cfg.method, Method::Packnet | Method::Iscil) {
+    if matches!(cfg.method, Method::Packnet | Method::Iscil | Method::TailPaper) {
         res["storage_bytes"] = states.iter().map(|s| s.storage_bytes).collect::<Vec<_>>().into();
     }
     if cfg.method == Method::Dmpel {

@@ -21,6 +21,7 @@
 //! | [`replay`] | the coefficient-replay buffer: f16 inputs, top-k (index, f16) coefficients, saved as MCAP |
 //! | [`ewc`] | online EWC: Fisher accumulation, consolidation, the quadratic penalty, safetensors state |
 //! | [`iscil`] | IsCiL's retrieval: seeded K-means prototypes (faer) of each skill's context embeddings, nearest-prototype skill per step |
+//! | [`tail`] | TAIL as the paper defines it: per-task full copies of state encoder, fusion and head, one file per task, selected by slot |
 //! | [`packnet`] | PackNet: per-element task ownership, pruning by magnitude, bit-packed mask files, each task's view of the weights |
 //! | [`schedule`] | learning-rate schedules (cosine, one-cycle) and gradient-norm clipping |
 //!
@@ -64,6 +65,7 @@ pub mod rng;
 pub mod router;
 pub mod runtime;
 pub mod schedule;
+pub mod tail;
 pub mod tap;
 pub mod train;
 

@@ -469,6 +469,17 @@ impl Policy {
         Ok(())
     }
 
+    /// Adds one expert to every adapted layer of the sub-modules `groups` only (the
+    /// others keep their libraries); seeds as [`Policy::add_experts`].
+    pub fn add_experts_in(&mut self, groups: &[usize], seed: u64) -> Result<()> {
+        for (i, (g, l)) in self.lora_layers_mut().into_iter().enumerate() {
+            if groups.contains(&g) {
+                l.library.add_expert(seed.wrapping_add(i as u64 * 0x9E37_79B9))?;
+            }
+        }
+        Ok(())
+    }
+
     /// The trainable expert tensors (the newest expert of every layer).
     pub fn expert_vars(&mut self) -> Vec<Var> {
         self.lora_layers_mut().into_iter().flat_map(|(_, l)| l.library.trainable_vars()).collect()

@@ -25,6 +25,7 @@ use super::lifelong::inference_coefficients;
 use super::packnet::{masked_vars, PackNet, SlotWeights};
 use super::policy::{Inputs, SUBMODULES};
 use super::rng::SplitMix64;
+use super::tail::{copied_vars, TaskCopies};
 use crate::embed::preprocess::{Flip, Preprocess};
 use crate::embed::Encoder;
 
@@ -74,6 +75,8 @@ pub struct PolicyRuntime {
     packnet: Option<SlotWeights>,
     /// IsCiL: every skill's prototypes, to retrieve the skill from the context.
     skills: Option<Skills>,
+    /// TAIL as the paper defines it: every task's copy of state encoder, fusion and head.
+    copies: Option<TaskCopies>,
 }
 
 fn round_f16(v: &mut [f32]) {
@@ -98,6 +101,7 @@ impl PolicyRuntime {
                 fixed_coefficients: false,
                 packnet_masks: Vec::new(),
                 iscil_prototypes: Vec::new(),
+                tail_copies: Vec::new(),
                 encoder: checkpoint_dir.to_path_buf(),
                 encoder_sha256: String::new(),
                 image_size: pc.image_size,
@@ -140,10 +144,16 @@ impl PolicyRuntime {
         } else {
             Some(Skills::read(&meta.iscil_prototypes, context_width(&meta.policy))?)
         };
+        let copies = if meta.tail_copies.is_empty() {
+            None
+        } else {
+            Some(TaskCopies::read(&meta.tail_copies, &copied_vars(&loaded.varmap)?, meta.slot)?)
+        };
         Ok(PolicyRuntime {
             rng,
             packnet,
             skills,
+            copies,
             meta,
             loaded,
             encoder,
@@ -163,11 +173,14 @@ impl PolicyRuntime {
     }
 
     /// Start an episode: the task instruction (the text the dataset recorded) and the
-    /// lifelong slot (the oracle task id: TAIL's expert, PackNet's weights; methods that
+    /// lifelong slot (the oracle task id: TAIL's expert and copies, PackNet's weights; methods that
     /// ignore it accept any).
     pub fn reset(&mut self, instruction: &str, slot: usize) -> anyhow::Result<()> {
         if let Some(w) = &self.packnet {
             w.select(slot)?;
+        }
+        if let Some(c) = &self.copies {
+            c.select(slot)?;
         }
         let (_, mut text) = self.encoder.embed_text(instruction)?;
         if self.meta.cache_dtype == "f16" {

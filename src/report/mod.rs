@@ -175,8 +175,12 @@ fn comparison_table(md: &mut String, runs: &[Run], members: &[usize]) {
 fn method_note(method: &str) -> Option<&'static str> {
     match method {
         "tail" => Some(
-            "TAIL with per-task LoRA sets in fusion, state encoder and head (the paper's TAIL fine-tunes \
-             full per-task copies of them); given the task id at evaluation",
+            "TAIL with per-task LoRA sets in fusion, state encoder and head (the paper's TAIL, with full \
+             per-task copies of them, is `tail-paper`); given the task id at evaluation",
+        ),
+        "tail-paper" => Some(
+            "TAIL as the paper defines it (full per-task copies of fusion, state encoder and head); given \
+             the task id at evaluation",
         ),
         "packnet" => Some("given the task id at evaluation (task i runs with the weights of tasks ≤ i)"),
         "iscil" => Some("not given the task id: each step's skill is the nearest K-means prototype's"),

@@ -23,7 +23,7 @@ pub const FORMAT: &str = "dmpel.results";
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Results {
     pub format: String,
-    /// `dmpel`, `seqft-full`, `seqft-frozen`, `seqft-lora`, `er`, `ewc`, `tail`, `packnet`, `multitask`, …
+    /// `dmpel`, `seqft-full`, `seqft-frozen`, `seqft-lora`, `er`, `ewc`, `tail`, `tail-paper`, `packnet`, `iscil`, `multitask`, …
     pub method: String,
     pub suite: String,
     /// κ task names in learning order.
@@ -48,7 +48,8 @@ pub struct Results {
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub er_bytes: Option<Vec<u64>>,
     /// What the method stores beyond the policy's weights after task K (PackNet: every
-    /// task's mask so far; IsCiL: every skill's prototypes), bytes.
+    /// task's mask so far; IsCiL: every skill's prototypes; tail-paper: every task's copy of
+    /// state, fusion and head), bytes.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub storage_bytes: Option<Vec<u64>>,
     /// `activation[K][m][j]`: mean coefficient of expert j of sub-module m on task K's data.
