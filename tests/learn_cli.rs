@@ -471,7 +471,7 @@ fn runtime_on_raw_frames_matches_the_training_path_on_caches() {
     );
     assert_eq!(stats["/embed/instruction"].count, 3);
     assert_eq!(stats["obs/joint_states"].count, 3 * (16 + 17 + 18));
-    assert_eq!(pc.policy.min_std, dmpel::learn::gmm::MIN_STD);
+    assert_eq!(pc.policy.min_std, dmpel::learn::gmm::DEFAULT_MIN_STD);
     let run = st.root.join("run-runtime");
     ok(&lifelong("dmpel", &run, &["--stop-after", "1"]), "lifelong");
     let ckpt = run.join("task-00");

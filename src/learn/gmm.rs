@@ -13,8 +13,17 @@ use super::ops::{log_sum_exp_keepdim, softplus};
 use super::rng::SplitMix64;
 use super::{shape_err, Result};
 
-/// The default floor added to softplus(scale) (the release's `min_std`).
-pub const MIN_STD: f64 = 1e-4;
+/// The release's floor added to softplus(scale): what a checkpoint that records no
+/// `min_std` was trained with.
+pub const RELEASE_MIN_STD: f64 = 1e-4;
+
+/// The floor new policies get (`--min-std`). With the release's 1e-4 the loss is won by
+/// near-delta modes on the gripper and rotation dimensions (log-density up to 9 nats per
+/// dimension); the mixture weights then stay flat, the likeliest mode is a catch-all, and
+/// its mean ignores the inputs: on LIBERO-Object task 0 (SeqFT-full, 60 epochs, lr 1e-3,
+/// 10 demos) held-out open-loop R² of x/y/z is −0.21/−0.74/−0.37 with 1e-4 and
+/// 0.83/0.91/0.80 with 0.05 (tools/sim/README.md, "Learning").
+pub const DEFAULT_MIN_STD: f64 = 0.05;
 
 /// How the action is read from the mixture at inference. The gripper is the last
 /// action dimension; LIBERO's gripper command is −1 (open) or +1 (close).

@@ -28,7 +28,7 @@ use serde::{Deserialize, Serialize};
 use super::attention::BlockCausalAttention;
 use super::film::Film;
 use super::frozen::Lin;
-use super::gmm::{choose_action, gmm_nll, ActionChoice, MIN_STD};
+use super::gmm::{choose_action, gmm_nll, ActionChoice, DEFAULT_MIN_STD, RELEASE_MIN_STD};
 use super::lora::{LoraConfig, LoraLinear};
 use super::normalize::{InputNorm, InputStats};
 use super::ops::{gelu, layer_norm};
@@ -81,7 +81,8 @@ pub struct PolicyConfig {
     /// experts on q and v, from cached tokens ([`super::tap`]). None: cached embeddings.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub tap_block: Option<usize>,
-    /// The floor added to the GMM's softplus std (`--min-std`; the release's 1e-4).
+    /// The floor added to the GMM's softplus std (`--min-std`; new policies
+    /// [`DEFAULT_MIN_STD`], the release's 1e-4 where a checkpoint records none).
     #[serde(default = "default_min_std")]
     pub min_std: f64,
     /// Per-dimension statistics of the inputs, which the policy standardises with
@@ -90,8 +91,9 @@ pub struct PolicyConfig {
     pub input_stats: Option<InputStats>,
 }
 
+/// Checkpoints written before the field existed were trained with the release's floor.
 fn default_min_std() -> f64 {
-    MIN_STD
+    RELEASE_MIN_STD
 }
 
 impl PolicyConfig {
@@ -120,7 +122,7 @@ impl PolicyConfig {
             bias_experts: false,
             clip,
             tap_block: None,
-            min_std: MIN_STD,
+            min_std: DEFAULT_MIN_STD,
             input_stats: None,
         }
     }
@@ -168,7 +170,7 @@ impl PolicyConfig {
             bias_experts: false,
             clip,
             tap_block: None,
-            min_std: MIN_STD,
+            min_std: DEFAULT_MIN_STD,
             input_stats: None,
         }
     }

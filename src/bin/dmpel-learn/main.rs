@@ -116,9 +116,10 @@ struct PretrainArgs {
     clip_weights: Option<PathBuf>,
     #[arg(long, default_value_t = 20)]
     epochs: usize,
-    /// Floor added to the GMM's softplus std (the release: 1e-4); larger keeps constant
-    /// action dimensions from winning the loss as near-delta modes
-    #[arg(long, default_value_t = dmpel::learn::gmm::MIN_STD)]
+    /// Floor added to the GMM's softplus std (the release: 1e-4). The default 0.05 keeps
+    /// near-delta modes on the gripper and rotations from winning the loss (with 1e-4 the
+    /// likeliest mode ignores the inputs; measured in tools/sim/README.md, "Learning")
+    #[arg(long, default_value_t = dmpel::learn::gmm::DEFAULT_MIN_STD)]
     min_std: f64,
     #[command(flatten)]
     optim: OptimArgs,
