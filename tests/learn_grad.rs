@@ -10,7 +10,7 @@ use candle_nn::VarBuilder;
 use dmpel::learn::attention::BlockCausalAttention;
 use dmpel::learn::film::Film;
 use dmpel::learn::frozen::frozen_linear;
-use dmpel::learn::gmm::{gmm_nll, mode_mean, MIN_STD};
+use dmpel::learn::gmm::{gmm_nll, mode_mean, RELEASE_MIN_STD};
 use dmpel::learn::lora::LoraLinear;
 use dmpel::learn::ops::{gelu, layer_norm, softmax_last_dim, softplus};
 use dmpel::learn::rng::SplitMix64;
@@ -493,11 +493,11 @@ fn gmm_nll_gradient_and_value() {
     let (mu, sc, lg) = (var(&mut rng, &[b, k, a]), var(&mut rng, &[b, k, a]), var(&mut rng, &[b, k]));
     let act = Var::from_tensor(&(randn(&mut rng, &[b, a]) * 0.5).unwrap().tanh().unwrap()).unwrap();
     let vars = [("means", &mu), ("scales", &sc), ("logits", &lg), ("actions", &act)];
-    check_grad("gmm_nll", &vars, &|| Ok(gmm_nll(&mu, &sc, &lg, &act, MIN_STD)?.sum_all()?));
+    check_grad("gmm_nll", &vars, &|| Ok(gmm_nll(&mu, &sc, &lg, &act, RELEASE_MIN_STD)?.sum_all()?));
 
     // One mode, one dimension: the plain Gaussian NLL.
     let t = |v: f64, s: &[usize]| Tensor::full(v, s, &Device::Cpu).unwrap();
-    for min_std in [MIN_STD, 0.05] {
+    for min_std in [RELEASE_MIN_STD, 0.05] {
         let nll =
             gmm_nll(&t(0.3, &[1, 1, 1]), &t(0.2, &[1, 1, 1]), &t(5.0, &[1, 1]), &t(0.1, &[1, 1]), min_std).unwrap();
         let (m, s) = (0.3f64.tanh(), (1.0 + 0.2f64.exp()).ln() + min_std);
@@ -509,7 +509,7 @@ fn gmm_nll_gradient_and_value() {
     let floor = 0.05f64.ln() + 0.5 * (2.0 * std::f64::consts::PI).ln();
     assert!((exact.unwrap().to_vec1::<f64>().unwrap()[0] - floor).abs() < 1e-9);
     // Far-away actions with tiny std stay finite (log-sum-exp).
-    let far = gmm_nll(&mu, &t(-30.0, &[b, k, a]), &lg, &t(0.99, &[b, a]), MIN_STD).unwrap();
+    let far = gmm_nll(&mu, &t(-30.0, &[b, k, a]), &lg, &t(0.99, &[b, a]), RELEASE_MIN_STD).unwrap();
     assert!(far.to_vec1::<f64>().unwrap().iter().all(|v| v.is_finite() && *v > 0.0));
 }
 
@@ -540,7 +540,18 @@ fn router_gradient() {
     // Same dropout mask at every evaluation: a fresh generator with the same seed.
     check_grad("router", &vars, &|| weighted_sum(&router.forward(&r, Some(&mut SplitMix64::new(15)))?, &w));
     let c: Vec<Vec<f64>> = router.forward(&r, Some(&mut SplitMix64::new(15))).unwrap().to_vec2().unwrap();
-    assert!(c.iter().flatten().all(|v| (0.0..=4.0).contains(v)), "2·sigmoid scaled by 1/(1−p) = 2 at most 4");
+    let clean: Vec<Vec<f64>> = router.forward(&r, None).unwrap().to_vec2().unwrap();
+    // training's coefficients are the clean ones or 0: inference sees what a kept sample trained with
+    let (mut kept, mut dropped) = (0, 0);
+    for (t, c) in c.iter().flatten().zip(clean.iter().flatten()) {
+        if *t == 0.0 && *c != 0.0 {
+            dropped += 1;
+        } else {
+            assert_eq!(t, c, "a kept coefficient is not rescaled");
+            kept += (*c != 0.0) as usize;
+        }
+    }
+    assert!(kept > 0 && dropped > 0, "p = 0.5 on 12 kept coefficients drops some and keeps some");
 }
 
 #[test]

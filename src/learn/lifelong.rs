@@ -305,7 +305,7 @@ fn coefficients(
             // the clean coefficients are what replay stores; training sees them after dropout
             let clean = router.forward(&batch.router_input, None)?; // (B, M·D), top-k
             let train = match dropout {
-                Some(rng) => rng.dropout(&clean, router.config().dropout)?,
+                Some(rng) => rng.drop_entries(&clean, router.config().dropout)?,
                 None => clean.clone(),
             };
             Ok((Some(train), Some(clean)))

@@ -39,11 +39,23 @@ impl SplitMix64 {
     /// Inverted dropout: each value zeroed with probability `p`, the kept ones scaled by
     /// 1/(1−p), as `torch.nn.Dropout` in training. `p` = 0 returns `x`.
     pub fn dropout(&mut self, x: &Tensor, p: f64) -> Result<Tensor> {
+        self.masked(x, p, (1.0 / (1.0 - p)) as f32)
+    }
+
+    /// Dropout without the rescale: each value zeroed with probability `p`, the kept ones
+    /// unchanged. For values a layer uses non-linearly (the router's coefficients, which
+    /// mix both A and B of a LoRA expert, so its delta grows with c²), where the 1/(1−p)
+    /// of [`SplitMix64::dropout`] would not keep the expectation and leaves inference at
+    /// (1−p)² of the gain a kept sample trained with.
+    pub fn drop_entries(&mut self, x: &Tensor, p: f64) -> Result<Tensor> {
+        self.masked(x, p, 1.0)
+    }
+
+    fn masked(&mut self, x: &Tensor, p: f64, kept: f32) -> Result<Tensor> {
         if p <= 0.0 {
             return Ok(x.clone());
         }
-        let keep: Vec<f32> =
-            (0..x.elem_count()).map(|_| if self.uniform() < p { 0.0 } else { (1.0 / (1.0 - p)) as f32 }).collect();
+        let keep: Vec<f32> = (0..x.elem_count()).map(|_| if self.uniform() < p { 0.0 } else { kept }).collect();
         let mask = Tensor::from_vec(keep, x.shape(), x.device())?.to_dtype(x.dtype())?;
         Ok((x * mask)?)
     }

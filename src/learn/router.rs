@@ -2,9 +2,13 @@
 //!
 //! `Linear(in→256) GELU Linear(256→256) GELU Linear(256→M·D)`, then 2·sigmoid (values in
 //! [0, 2]), then top-k inside each sub-module's group of D (the k largest kept at their
-//! values, ties to the lower index, the rest zero), then — while training — inverted
-//! dropout on the coefficients (kept ones scaled by 1/(1−p), as `torch.nn.Dropout`),
-//! applied after top-k. The output (B, M·D) is laid out group-major: sub-module m's
+//! values, ties to the lower index, the rest zero), then — while training — dropout on
+//! the coefficients, applied after top-k: each zeroed with probability p, the kept ones
+//! at their values. Not `torch.nn.Dropout`'s 1/(1−p) rescale: a coefficient mixes both A
+//! and B of its expert, so the expert's delta grows with c², and the rescale trains every
+//! kept sample at 1/(1−p)² of the gain inference gives it. Measured on LIBERO-Object
+//! task 0 (DMPEL, 60 epochs): with the rescale, the saved checkpoint's training-window
+//! NLL is −11.0 with training's dropout and +1.0 without it (tools/sim/README.md, "Learning"). The output (B, M·D) is laid out group-major: sub-module m's
 //! coefficients are columns m·D .. (m+1)·D.
 //!
 //! Growth (the paper's): the last layer gains one output per group; the new rows and
@@ -140,7 +144,7 @@ impl Router {
         let s = self.scores(r)?;
         let c = top_k_sizes(&s, &self.cfg.group_sizes(), self.cfg.top_k)?;
         match dropout {
-            Some(rng) => rng.dropout(&c, self.cfg.dropout),
+            Some(rng) => rng.drop_entries(&c, self.cfg.dropout),
             None => Ok(c),
         }
     }
