@@ -349,6 +349,7 @@ def test_openloop_against_the_module(generated, tiny_checkpoint, tmp_path):
     for m, v, q, s, sd in zip(rep["mse"], rep["var"], rep["r2"], rep["spread"], pred.std(0)):
         if v > 1e-12:
             assert abs(q - (1 - m / v)) < 1e-9 and abs(s - sd / np.sqrt(v)) < 1e-9
+    assert abs(rep["gripper_sign"] - (np.sign(pred[:, -1]) == np.sign(acts[:, -1])).mean()) < 1e-12
 
 
 @needs_runtime

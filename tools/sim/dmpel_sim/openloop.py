@@ -10,6 +10,8 @@ and its actions are compared with the demo's:
            (0: no better than always answering the demos' mean action)
   spread[d] std of the predicted actions over all steps / std of the demo actions
            (near 0: the policy answers the same action whatever it sees)
+  gripper_sign  fraction of steps whose predicted gripper command has the demo's sign
+           (LIBERO's gripper: -1 open, +1 close; the last action dimension)
 
 A policy that reaches a low training NLL but has r2 ≈ 0 and spread ≈ 0 has learned an
 action distribution that ignores its inputs; closed-loop success will be 0 then.
@@ -113,6 +115,7 @@ def openloop(policy_dir, demo_file, episodes=None, slot=0, t_syn=1, top_k=None, 
     r2 = np.where(var > tiny, 1.0 - mse / np.maximum(var, tiny), 0.0)
     spread = np.where(var > tiny, pred.std(axis=0) / np.sqrt(np.maximum(var, tiny)), 0.0)
     dims = DIMS if true.shape[1] == len(DIMS) else tuple(str(i) for i in range(true.shape[1]))
+    gripper_sign = float((np.sign(pred[:, -1]) == np.sign(true[:, -1])).mean())
     return {
         "format": "dmpel.openloop",
         "policy": policy_dir,
@@ -127,6 +130,7 @@ def openloop(policy_dir, demo_file, episodes=None, slot=0, t_syn=1, top_k=None, 
         "var": var.tolist(),
         "r2": r2.tolist(),
         "spread": spread.tolist(),
+        "gripper_sign": gripper_sign,
     }
 
 
@@ -135,4 +139,5 @@ def format_table(rep):
              f"{'dim':>8} {'mse':>9} {'var':>9} {'r2':>7} {'spread':>7}"]
     for i, d in enumerate(rep["dims"]):
         lines.append(f"{d:>8} {rep['mse'][i]:9.4f} {rep['var'][i]:9.4f} {rep['r2'][i]:7.3f} {rep['spread'][i]:7.3f}")
+    lines.append(f"gripper sign right on {100 * rep['gripper_sign']:.1f}% of steps")
     return "\n".join(lines)
