@@ -51,6 +51,9 @@ def build_parser():
     p.add_argument("-o", "--out", required=True, help="output directory")
     p.add_argument("--seed", type=int, default=0, help="seed (default 0)")
     p.add_argument("--max-attempts", type=int, default=None, help="attempts per task (default 2*demos+10)")
+    p.add_argument("--action-noise", type=float, default=0.0, metavar="STD",
+                   help="std of independent Gaussian noise added to the expert's position action at every "
+                        "step, executed and recorded (the expert corrects it; default 0: none)")
     _add_render(p, "the demos' cameras draw")
     p.add_argument("--compress", type=int, default=None, metavar="LEVEL",
                    help="gzip level for datasets (default: none, like LIBERO)")
@@ -250,7 +253,8 @@ def cmd_generate(args):
     if args.max_attempts is not None and args.max_attempts < 1:
         raise SimError(f"--max-attempts must be at least 1 (got {args.max_attempts})")
     generate(args.suite, args.tasks, args.demos, args.out, seed=args.seed, workers=args.workers,
-             max_attempts=args.max_attempts, compression=args.compress, render_meshes=args.render_meshes)
+             max_attempts=args.max_attempts, compression=args.compress, render_meshes=args.render_meshes,
+             action_noise=args.action_noise)
     return 0
 
 

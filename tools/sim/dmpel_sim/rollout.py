@@ -24,16 +24,25 @@ def sample_fresh_state(env, ep_seed):
     return env.sim.get_state().flatten().copy()
 
 
-def run_expert(env, bddl_text, init_state, record=True, max_steps=MAX_STEPS, seed=0):
+def run_expert(env, bddl_text, init_state, record=True, max_steps=MAX_STEPS, seed=0, action_noise=0.0):
     """Run the expert from `init_state` (pre-settle), cameras off.
 
     Returns dict(success, steps, states, actions, model_xml, init_state, failed):
     the settle no-ops are executed but not recorded (as LIBERO drops its first
     steps); `init_state` is the state after settling = states[0].
+
+    `action_noise` > 0: every recorded step adds independent N(0, action_noise²)
+    noise (seeded by `seed`) to the three position dimensions of the expert's action,
+    clipped to [-1, 1], and executes and records that noisy action, so `actions`
+    still replays the recorded states. The expert reads the state at every step and
+    corrects the drift, so the demos visit states off its own path together with the
+    actions that lead back (noise injection at collection, for closed-loop robustness).
+    The noise is independent per step, so it has mean 0 given the state.
     """
     E.set_cameras(env, False)
     E.set_sim_state(env, init_state)
     expert = PickPlaceExpert(env, bddl_text, rng=np.random.default_rng(seed))
+    noise_rng = np.random.default_rng([seed, 0x4E4F495345])
     states, actions = [], []
     hold = 0
     success = False
@@ -42,6 +51,9 @@ def run_expert(env, bddl_text, init_state, record=True, max_steps=MAX_STEPS, see
         if record and recording:
             states.append(env.sim.get_state().flatten().copy())
         a = np.asarray(expert.act(), dtype=np.float64)
+        if action_noise > 0 and recording:
+            a = a.copy()
+            a[:3] = np.clip(a[:3] + noise_rng.normal(0.0, action_noise, 3), -1.0, 1.0)
         if record and recording:
             actions.append(a)
         env.step(a)
