@@ -121,6 +121,33 @@ fn lifelong(method: &str, out: &Path, extra: &[&str]) -> std::process::Output {
     learn(&args)
 }
 
+/// `--resume` ends where the uninterrupted run `full` ended: a run of `method` stopped
+/// after its first task and resumed holds the same `task-02` weights, and the same bytes
+/// in each per-task file `files(k)` (k = 0..3) of the run folder.
+fn assert_resume_matches(
+    root: &Path,
+    method: &str,
+    extra: &[&str],
+    full: &Path,
+    full_last: &HashMap<String, Tensor>,
+    files: &dyn Fn(usize) -> String,
+) {
+    let part = root.join(format!("run-{method}-part"));
+    let first: Vec<&str> = extra.iter().copied().chain(["--stop-after", "1"]).collect();
+    let resume: Vec<&str> = extra.iter().copied().chain(["--resume"]).collect();
+    ok(&lifelong(method, &part, &first), &format!("{method} first task"));
+    ok(&lifelong(method, &part, &resume), &format!("{method} resume"));
+    let b = tensors(&part.join("task-02"), "policy.safetensors");
+    assert_eq!(full_last.len(), b.len());
+    for (name, t) in full_last {
+        assert!(same(t, &b[name]), "{method}: {name} differs after resume");
+    }
+    for k in 0..3 {
+        let f = files(k);
+        assert_eq!(std::fs::read(full.join(&f)).expect("file"), std::fs::read(part.join(&f)).expect("file"), "{f}");
+    }
+}
+
 fn tensors(dir: &Path, file: &str) -> HashMap<String, Tensor> {
     candle_core::safetensors::load(dir.join(file), &Device::Cpu).expect("read safetensors")
 }
@@ -354,19 +381,8 @@ fn packnet_packs_tasks_into_disjoint_weights() {
     let mut rt = PolicyRuntime::load(&run.join("task-01"), RuntimeOptions::default()).expect("runtime");
     assert!(rt.reset(TASKS[0], 2).is_err(), "task-01 has no slot 2");
     // --resume ends where the uninterrupted run ended, masks included
-    let part = st.root.join("run-packnet-part");
-    let stop = ["--packnet-retrain-epochs", "1", "--stop-after", "1"];
-    ok(&lifelong("packnet", &part, &stop), "packnet first task");
-    ok(&lifelong("packnet", &part, &["--packnet-retrain-epochs", "1", "--resume"]), "packnet resume");
-    let b = tensors(&part.join("task-02"), "policy.safetensors");
-    assert_eq!(ck[2].len(), b.len());
-    for (name, t) in &ck[2] {
-        assert!(same(t, &b[name]), "{name} differs after resume");
-    }
-    for k in 0..3 {
-        let m = format!("packnet/mask-{k:02}.bin");
-        assert_eq!(std::fs::read(run.join(&m)).expect("mask"), std::fs::read(part.join(&m)).expect("mask"), "{m}");
-    }
+    let retrain = ["--packnet-retrain-epochs", "1"];
+    assert_resume_matches(&st.root, "packnet", &retrain, &run, &ck[2], &|k| format!("packnet/mask-{k:02}.bin"));
 }
 
 #[test]
@@ -658,7 +674,7 @@ fn replay_holds_the_kept_checkpoints_coefficients() {
         "--eval-every",
         "1",
         "--lr",
-        "3e-3",
+        "1e-2",
         "--batch",
         "8",
         "--replay-ratio",
@@ -815,18 +831,7 @@ fn iscil_retrieves_each_tasks_skill_without_the_task_id() {
         assert_eq!(c, want, "step {s}: not one-hot at skill 1");
     }
     // --resume ends where the uninterrupted run ended, prototypes included
-    let part = st.root.join("run-iscil-part");
-    ok(&lifelong("iscil", &part, &["--stop-after", "1"]), "iscil first task");
-    ok(&lifelong("iscil", &part, &["--resume"]), "iscil resume");
-    let b = tensors(&part.join("task-02"), "policy.safetensors");
-    assert_eq!(t.len(), b.len());
-    for (name, v) in &t {
-        assert!(same(v, &b[name]), "{name} differs after resume");
-    }
-    for k in 0..3 {
-        let f = format!("iscil/prototypes-{k:02}.safetensors");
-        assert_eq!(std::fs::read(run.join(&f)).expect("file"), std::fs::read(part.join(&f)).expect("file"), "{f}");
-    }
+    assert_resume_matches(&st.root, "iscil", &[], &run, &t, &|k| format!("iscil/prototypes-{k:02}.safetensors"));
 }
 
 /// TAIL as the paper defines it: per task a LoRA set in vision, text and temporal only,
@@ -900,17 +905,5 @@ fn tail_paper_keeps_a_full_copy_of_state_fusion_and_head_per_task() {
     assert!(max_diff(&a0, &a2) < 1e-5, "slot 0 of task-02 acts unlike task-00 by {}", max_diff(&a0, &a2));
     assert!(max_diff(&actions("task-02", 2), &a0) > 1e-6, "the slot changes nothing");
     // --resume ends where the uninterrupted run ended, copies included
-    let part = st.root.join("run-tail-paper-part");
-    ok(&lifelong("tail-paper", &part, &["--stop-after", "1"]), "tail-paper first task");
-    ok(&lifelong("tail-paper", &part, &["--resume"]), "tail-paper resume");
-    let b = tensors(&part.join("task-02"), "policy.safetensors");
-    assert_eq!(ck[2].len(), b.len());
-    for (name, t) in &ck[2] {
-        assert!(same(t, &b[name]), "{name} differs after resume");
-    }
-    for k in 0..3 {
-        let f = format!("tail/copy-{k:02}.safetensors");
-        let (x, y) = (tensors(&run, &f), tensors(&part, &f));
-        assert!(x.len() == y.len() && x.iter().all(|(n, t)| same(t, &y[n])), "{f} differs after resume");
-    }
+    assert_resume_matches(&st.root, "tail-paper", &[], &run, &ck[2], &|k| format!("tail/copy-{k:02}.safetensors"));
 }

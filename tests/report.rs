@@ -158,11 +158,13 @@ fn table_numbers_are_the_paper_metrics() {
     }
     // Formatting to three decimals: the negative NBT stays negative.
     assert_eq!(rows["1"][4], "-0.017");
-    assert_eq!(rows["1"][7], "1200200");
-    assert_eq!(rows["1"][8], "12.3 kB"); // 12288 B
-    assert_eq!(rows["1"][9], "3.0 MB");
-    assert_eq!(rows["1"][10], "6 min 10 s"); // 120.5 + 118.25 + 131.0 = 369.75 s
-    assert_eq!(rows["2"][8], "—");
+    // every success rate says how many episodes it is from: report (selection) per task
+    assert_eq!(rows["1"][7], "10 (10)");
+    assert_eq!(rows["1"][8], "1200200");
+    assert_eq!(rows["1"][9], "12.3 kB"); // 12288 B
+    assert_eq!(rows["1"][10], "3.0 MB");
+    assert_eq!(rows["1"][11], "6 min 10 s"); // 120.5 + 118.25 + 131.0 = 369.75 s
+    assert_eq!(rows["2"][9], "—");
 
     let mt = &rows["3"];
     assert_eq!(mt[1], "multitask");

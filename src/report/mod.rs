@@ -126,9 +126,9 @@ pub fn render(runs: &[Run], stages: Option<(&Path, &Seconds)>) -> (String, Vec<(
 fn comparison_table(md: &mut String, runs: &[Run], members: &[usize]) {
     let _ = writeln!(
         md,
-        "| run | method | tasks | FWT | NBT | AUC | Final SR | trainable params | coef. replay | ER storage (20%) | wall time |"
+        "| run | method | tasks | FWT | NBT | AUC | Final SR | episodes per task: report (selection) | trainable params | coef. replay | ER storage (20%) | wall time |"
     );
-    let _ = writeln!(md, "|---|---|---|---|---|---|---|---|---|---|---|");
+    let _ = writeln!(md, "|---|---|---|---|---|---|---|---|---|---|---|---|");
     let mut proxy = false;
     for &i in members {
         let run = &runs[i];
@@ -142,15 +142,20 @@ fn comparison_table(md: &mut String, runs: &[Run], members: &[usize]) {
         } else {
             r.tasks.len().to_string()
         };
+        let selection = match r.selection.source {
+            SelectionSource::ClosedLoop => r.selection.episodes.to_string(),
+            _ => "—".to_string(),
+        };
         let _ = writeln!(
             md,
-            "| {} | {} | {tasks} | {}{mark} | {} | {}{mark} | {:.3} | {} | {} | {} | {} |",
+            "| {} | {} | {tasks} | {}{mark} | {} | {}{mark} | {:.3} | {} ({selection}) | {} | {} | {} | {} |",
             i + 1,
             cell_text(&r.method),
             opt3(m.fwt),
             opt3(m.nbt),
             opt3(m.auc),
             m.final_sr,
+            r.report_episodes,
             r.params.trainable.last().map_or("—".into(), u64::to_string),
             r.replay_bytes.as_ref().and_then(|b| b.last()).map_or("—".into(), |&b| human_bytes(b)),
             r.er_bytes.as_ref().and_then(|b| b.last()).map_or("—".into(), |&b| human_bytes(b)),

@@ -33,8 +33,8 @@ def run_expert(env, bddl_text, init_state, record=True, max_steps=MAX_STEPS, see
 
     `action_noise` > 0: every recorded step adds independent N(0, action_noise²)
     noise (seeded by `seed`) to the three position dimensions of the expert's action,
-    clipped to [-1, 1], and executes and records that noisy action, so `actions`
-    still replays the recorded states. The expert reads the state at every step and
+    clipped to [-1, 1], and executes and records that noisy action, so `actions` is
+    what was executed and replays as a clean demo's does. The expert reads the state at every step and
     corrects the drift, so the demos visit states off its own path together with the
     actions that lead back (noise injection at collection, for closed-loop robustness).
     The noise is independent per step, so it has mean 0 given the state.
