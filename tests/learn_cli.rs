@@ -121,6 +121,35 @@ fn lifelong(method: &str, out: &Path, extra: &[&str]) -> std::process::Output {
     learn(&args)
 }
 
+/// Episode 0 of a prepared file as the policy runtime takes it: both cameras' frames and
+/// the joint and gripper states, stepped one control step at a time.
+struct Frames {
+    arrays: Vec<Array>,
+    joint: Vec<f32>,
+    gripper: Vec<f32>,
+    h: usize,
+    w: usize,
+}
+
+impl Frames {
+    fn episode0(prepared: &Path) -> Frames {
+        let file = dmpel::format::reader::PreparedFile::open(prepared).expect("prepared");
+        let keys = ["obs/agentview_rgb", "obs/eye_in_hand_rgb", "obs/joint_states", "obs/gripper_states"];
+        let arrays = file.read_episode(0, &keys).expect("episode 0");
+        let (h, w) = (arrays[0].shape[1], arrays[0].shape[2]);
+        let (joint, gripper) = (arrays[2].to_f32(), arrays[3].to_f32());
+        Frames { arrays, joint, gripper, h, w }
+    }
+
+    /// Step `s` of the episode through `rt`.
+    fn act(&self, rt: &mut dmpel::learn::runtime::PolicyRuntime, s: usize) -> [f32; 7] {
+        let px = self.h * self.w * 3;
+        let img = |c: usize| &self.arrays[c].data[s * px..(s + 1) * px];
+        let (joint, gripper) = (&self.joint[s * 7..(s + 1) * 7], &self.gripper[s * 2..(s + 1) * 2]);
+        rt.act(img(0), img(1), self.h, self.w, joint, gripper).expect("act")
+    }
+}
+
 /// `--resume` ends where the uninterrupted run `full` ended: a run of `method` stopped
 /// after its first task and resumed holds the same `task-02` weights, and the same bytes
 /// in each per-task file `files(k)` (k = 0..3) of the run folder.
@@ -359,21 +388,11 @@ fn packnet_packs_tasks_into_disjoint_weights() {
     }
     // the runtime selects by the slot at reset: task-02 at slot 0 acts as task-00 does
     let manifest = dmpel::learn::data::Manifest::load(&st.manifest).expect("manifest");
-    let file = dmpel::format::reader::PreparedFile::open(&manifest.tasks[0].prepared).expect("prepared");
-    let keys = ["obs/agentview_rgb", "obs/eye_in_hand_rgb", "obs/joint_states", "obs/gripper_states"];
-    let arrays = file.read_episode(0, &keys).expect("episode 0");
-    let (h, wd) = (arrays[0].shape[1], arrays[0].shape[2]);
-    let px = h * wd * 3;
-    let (joint, gripper) = (arrays[2].to_f32(), arrays[3].to_f32());
+    let frames = Frames::episode0(&manifest.tasks[0].prepared);
     let actions = |ckpt: &str, slot: usize| -> Vec<[f32; 7]> {
         let mut rt = PolicyRuntime::load(&run.join(ckpt), RuntimeOptions::default()).expect("runtime");
         rt.reset(TASKS[0], slot).expect("reset");
-        (0..4)
-            .map(|s| {
-                let img = |c: usize| &arrays[c].data[s * px..(s + 1) * px];
-                rt.act(img(0), img(1), h, wd, &joint[s * 7..(s + 1) * 7], &gripper[s * 2..(s + 1) * 2]).expect("act")
-            })
-            .collect()
+        (0..4).map(|s| frames.act(&mut rt, s)).collect()
     };
     let bits = |a: &[[f32; 7]]| a.iter().flatten().map(|x| x.to_bits()).collect::<Vec<_>>();
     assert_eq!(bits(&actions("task-02", 0)), bits(&actions("task-00", 0)), "slot 0 of task-02 is not task-00");
@@ -596,22 +615,14 @@ fn runtime_on_raw_frames_matches_the_training_path_on_caches() {
     assert_eq!(meta.policy.input_stats.as_ref(), Some(&stats), "the lifelong checkpoint carries the statistics");
     let manifest = Manifest::load(&st.manifest).expect("manifest");
     let task = TaskData::load(&manifest.tasks[0], &meta.policy, Source::Cache).expect("task from its cache");
-    let file = dmpel::format::reader::PreparedFile::open(&manifest.tasks[0].prepared).expect("prepared");
-    let keys = ["obs/agentview_rgb", "obs/eye_in_hand_rgb", "obs/joint_states", "obs/gripper_states"];
-    let arrays = file.read_episode(0, &keys).expect("episode 0");
-    let (h, w) = (arrays[0].shape[1], arrays[0].shape[2]);
-    let px = h * w * 3;
-    let (joint, gripper) = (arrays[2].to_f32(), arrays[3].to_f32());
+    let frames = Frames::episode0(&manifest.tasks[0].prepared);
     let runtime = |action, seed| {
         let opts = RuntimeOptions { action, seed, ..RuntimeOptions::default() };
         let mut rt = PolicyRuntime::load(&ckpt, opts).expect("runtime");
         rt.reset(&task.instruction, 0).expect("reset");
         rt
     };
-    let act = |rt: &mut PolicyRuntime, s: usize| -> Vec<f32> {
-        let img = |c: usize| &arrays[c].data[s * px..(s + 1) * px];
-        rt.act(img(0), img(1), h, w, &joint[s * 7..(s + 1) * 7], &gripper[s * 2..(s + 1) * 2]).expect("act").to_vec()
-    };
+    let act = |rt: &mut PolicyRuntime, s: usize| -> Vec<f32> { frames.act(rt, s).to_vec() };
     let (t, len) = (meta.policy.context, task.episodes[0].len);
     let mut rt = runtime(ActionChoice::Mode, 0);
     let (mut worst_action, mut worst_input, mut worst_coef, mut checked) = (0f32, 0f32, 0f32, 0);
@@ -815,17 +826,11 @@ fn iscil_retrieves_each_tasks_skill_without_the_task_id() {
         assert_eq!(p["prototypes"].dims(), [BASES, width], "task {k}: more than {BASES} training windows");
     }
     // the runtime retrieves from frames alone: task 1's episode, slot 0 given
-    let file = dmpel::format::reader::PreparedFile::open(&manifest.tasks[1].prepared).expect("prepared");
-    let keys = ["obs/agentview_rgb", "obs/eye_in_hand_rgb", "obs/joint_states", "obs/gripper_states"];
-    let arrays = file.read_episode(0, &keys).expect("episode 0");
-    let (h, w) = (arrays[0].shape[1], arrays[0].shape[2]);
-    let px = h * w * 3;
-    let (joint, gripper) = (arrays[2].to_f32(), arrays[3].to_f32());
+    let frames = Frames::episode0(&manifest.tasks[1].prepared);
     let mut rt = PolicyRuntime::load(&run.join("task-02"), RuntimeOptions::default()).expect("runtime");
     rt.reset(TASKS[1], 0).expect("reset");
     for s in 0..4 {
-        let img = |c: usize| &arrays[c].data[s * px..(s + 1) * px];
-        rt.act(img(0), img(1), h, w, &joint[s * 7..(s + 1) * 7], &gripper[s * 2..(s + 1) * 2]).expect("act");
+        frames.act(&mut rt, s);
         let c = rt.last_coefficients().expect("coefficients");
         let want: Vec<f32> = (0..6 * 3).map(|i| if i % 3 == 1 { 1.0 } else { 0.0 }).collect();
         assert_eq!(c, want, "step {s}: not one-hot at skill 1");
@@ -885,21 +890,11 @@ fn tail_paper_keeps_a_full_copy_of_state_fusion_and_head_per_task() {
     assert_eq!(trainable, [(copy_n + set) as u64; 3]);
     // the runtime: task-02 at slot 0 acts as task-00 does
     let manifest = dmpel::learn::data::Manifest::load(&st.manifest).expect("manifest");
-    let file = dmpel::format::reader::PreparedFile::open(&manifest.tasks[0].prepared).expect("prepared");
-    let keys = ["obs/agentview_rgb", "obs/eye_in_hand_rgb", "obs/joint_states", "obs/gripper_states"];
-    let arrays = file.read_episode(0, &keys).expect("episode 0");
-    let (h, w) = (arrays[0].shape[1], arrays[0].shape[2]);
-    let px = h * w * 3;
-    let (joint, gripper) = (arrays[2].to_f32(), arrays[3].to_f32());
+    let frames = Frames::episode0(&manifest.tasks[0].prepared);
     let actions = |ckpt: &str, slot: usize| -> Vec<f32> {
         let mut rt = PolicyRuntime::load(&run.join(ckpt), RuntimeOptions::default()).expect("runtime");
         rt.reset(TASKS[0], slot).expect("reset");
-        (0..4)
-            .flat_map(|s| {
-                let img = |c: usize| &arrays[c].data[s * px..(s + 1) * px];
-                rt.act(img(0), img(1), h, w, &joint[s * 7..(s + 1) * 7], &gripper[s * 2..(s + 1) * 2]).expect("act")
-            })
-            .collect()
+        (0..4).flat_map(|s| frames.act(&mut rt, s)).collect()
     };
     let (a0, a2) = (actions("task-02", 0), actions("task-00", 0));
     assert!(max_diff(&a0, &a2) < 1e-5, "slot 0 of task-02 acts unlike task-00 by {}", max_diff(&a0, &a2));
