@@ -16,6 +16,7 @@ use candle_core::{Device, Tensor};
 use common::{libero_fixture, A};
 use dmpel::format::dtype::{Array, DType};
 use dmpel::learn::checkpoint::load_lifelong;
+use dmpel::learn::policy::{PolicyConfig, RouterWindow};
 use dmpel::learn::replay::ReplayBuffer;
 
 const TASKS: [&str; 3] = [
@@ -587,10 +588,6 @@ fn max_diff(a: &[f32], b: &[f32]) -> f32 {
 /// training path on cached windows see the same standardised inputs and act alike.
 #[test]
 fn runtime_on_raw_frames_matches_the_training_path_on_caches() {
-    use dmpel::learn::data::{cache_batch, Manifest, Sample, Source, TaskData};
-    use dmpel::learn::gmm::ActionChoice;
-    use dmpel::learn::lifelong::inference_coefficients;
-    use dmpel::learn::runtime::{PolicyRuntime, RuntimeOptions};
     let st = setup();
     let pc = dmpel::learn::checkpoint::read_pretrained_config(&st.pretrained).expect("config");
     let stats = pc.policy.input_stats.clone().expect("the pretrained checkpoint has input_stats");
@@ -608,11 +605,24 @@ fn runtime_on_raw_frames_matches_the_training_path_on_caches() {
     assert_eq!(stats["/embed/instruction"].count, 3);
     assert_eq!(stats["obs/joint_states"].count, 3 * (16 + 17 + 18));
     assert_eq!(pc.policy.min_std, dmpel::learn::gmm::DEFAULT_MIN_STD);
-    let run = st.root.join("run-runtime");
-    ok(&lifelong("dmpel", &run, &["--stop-after", "1"]), "lifelong");
+    for window in [RouterWindow::Mean, RouterWindow::First] {
+        runtime_matches_training_path(st, &stats, window);
+    }
+}
+
+/// One run of [`runtime_on_raw_frames_matches_the_training_path_on_caches`] with the
+/// router averaging `window`'s steps.
+fn runtime_matches_training_path(st: &Setup, stats: &dmpel::learn::normalize::InputStats, window: RouterWindow) {
+    use dmpel::learn::data::{cache_batch, Manifest, Sample, Source, TaskData};
+    use dmpel::learn::gmm::ActionChoice;
+    use dmpel::learn::lifelong::inference_coefficients;
+    use dmpel::learn::runtime::{PolicyRuntime, RuntimeOptions};
+    let run = st.root.join(format!("run-runtime-{}", window.name()));
+    ok(&lifelong("dmpel", &run, &["--stop-after", "1", "--router-window", window.name()]), "lifelong");
     let ckpt = run.join("task-00");
     let (meta, loaded) = load_lifelong(&ckpt, &Device::Cpu).expect("load");
-    assert_eq!(meta.policy.input_stats.as_ref(), Some(&stats), "the lifelong checkpoint carries the statistics");
+    assert_eq!(meta.policy.router_window, window, "the checkpoint records the router window");
+    assert_eq!(meta.policy.input_stats.as_ref(), Some(stats), "the lifelong checkpoint carries the statistics");
     let manifest = Manifest::load(&st.manifest).expect("manifest");
     let task = TaskData::load(&manifest.tasks[0], &meta.policy, Source::Cache).expect("task from its cache");
     let frames = Frames::episode0(&manifest.tasks[0].prepared);
@@ -631,7 +641,7 @@ fn runtime_on_raw_frames_matches_the_training_path_on_caches() {
         if s + 1 < t {
             continue;
         }
-        // the training window ending at step s: the same T steps, the router on all of them
+        // the training window ending at step s: the same T steps, the router on `window`'s
         let b = cache_batch(
             &[&task],
             &[Sample { task: 0, episode: 0, start: s + 1 - t }],
@@ -650,6 +660,19 @@ fn runtime_on_raw_frames_matches_the_training_path_on_caches() {
         worst_input = worst_input.max(max_diff(&rt.last_router_input().expect("router input"), &r));
         // standardised: the image embeddings' offset (≈ their magnitude) is gone
         assert!(r.iter().all(|x| x.abs() < 50.0), "router input not standardised: {r:?}");
+        if window == RouterWindow::First {
+            // the window's oldest step alone: the one-step window starting there
+            let one = cache_batch(
+                &[&task],
+                &[Sample { task: 0, episode: 0, start: s + 1 - t }],
+                &[0],
+                &PolicyConfig { context: 1, ..meta.policy.clone() },
+                &Device::Cpu,
+            )
+            .expect("batch");
+            let r1: Vec<f32> = one.router_input.flatten_all().and_then(|r| r.to_vec1()).expect("router input");
+            assert!(max_diff(&r, &r1) < 1e-5, "first: the router input is not the window's first step");
+        }
         let cv: Vec<f32> = c.expect("dmpel has coefficients").flatten_all().and_then(|c| c.to_vec1()).expect("c");
         worst_coef = worst_coef.max(max_diff(&rt.last_coefficients().expect("coefficients"), &cv));
         checked += 1;

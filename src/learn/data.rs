@@ -365,7 +365,8 @@ pub fn cache_batch(
     // the policy standardises its inputs itself; the router input is standardised here
     let learn_err = |e: super::LearnError| candle_core::Error::Msg(e.to_string());
     let norm = InputNorm::new(cfg, device).map_err(learn_err)?;
-    let router_input = inputs.router_input(&mask, &norm).map_err(learn_err)?;
+    let router_steps = cfg.router_window.mask(&mask).map_err(learn_err)?;
+    let router_input = inputs.router_input(&router_steps, &norm).map_err(learn_err)?;
     Ok(Batch {
         inputs,
         actions: Tensor::from_vec(actions, (b, t, cfg.action_dim), device)?,

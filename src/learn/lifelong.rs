@@ -37,7 +37,7 @@ use super::ewc::Ewc;
 use super::gmm::ActionChoice;
 use super::iscil::{self, Skills};
 use super::packnet::{self, PackNet, Trains};
-use super::policy::{Policy, SUBMODULES};
+use super::policy::{Policy, RouterWindow, SUBMODULES};
 use super::render::RenderMeshes;
 use super::replay::ReplayBuffer;
 use super::rng::SplitMix64;
@@ -192,6 +192,14 @@ pub struct LifelongConfig {
     /// Overrides the pretrained policy's GMM std floor (`--min-std`), stored in every checkpoint.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub min_std: Option<f64>,
+    /// Overrides which window steps the router averages (`--router-window`), stored in
+    /// every checkpoint so that the runtime averages the same ones.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub router_window: Option<RouterWindow>,
+    /// DMPEL: the router's learning rate while a task trains (`--router-lr`; None: the
+    /// experts' `optim.lr`). The schedule scales both alike.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub router_lr: Option<f64>,
 }
 
 impl LifelongConfig {
@@ -221,6 +229,8 @@ impl LifelongConfig {
             seed: 0,
             eval: None,
             min_std: None,
+            router_window: None,
+            router_lr: None,
         }
     }
 }
@@ -549,6 +559,9 @@ pub fn run(opts: &RunOptions, log: &dyn Fn(String)) -> anyhow::Result<PathBuf> {
     if let Some(m) = cfg.min_std {
         base.policy.cfg.min_std = m;
     }
+    if let Some(w) = cfg.router_window {
+        base.policy.cfg.router_window = w;
+    }
     let pcfg = base.policy.cfg.clone();
     let t_load = Instant::now();
     let tasks = opts
@@ -759,16 +772,18 @@ fn learn_task(
         vars.extend(trained_base.iter().map(|(_, v)| v.clone()));
     }
     vars.extend(st.policy.expert_vars());
-    if let Some(r) = &st.router {
-        vars.extend(r.named_vars().into_iter().map(|(_, v)| v));
-    }
+    let router_vars: Vec<Var> =
+        st.router.as_ref().map(|r| r.named_vars().into_iter().map(|(_, v)| v).collect()).unwrap_or_default();
     let trainable: usize = if masks.is_empty() {
-        vars.iter().map(|v| v.elem_count()).sum()
+        vars.iter().chain(&router_vars).map(|v| v.elem_count()).sum()
     } else {
         masks.iter().map(ElementMask::count).sum::<candle_core::Result<usize>>()?
+            + router_vars.iter().map(|v| v.elem_count()).sum::<usize>()
     };
     let per_epoch = train.len().div_ceil(cfg.batch);
-    let mut trainer = Trainer::new(vars, cfg.optim.clone(), per_epoch * cfg.epochs)?.with_masks(masks)?;
+    let router_scale = cfg.router_lr.map_or(1.0, |lr| lr / cfg.optim.lr);
+    let groups = vec![(vars, 1.0), (router_vars, router_scale)];
+    let mut trainer = Trainer::with_groups(groups, cfg.optim.clone(), per_epoch * cfg.epochs)?.with_masks(masks)?;
     let mut rng = SplitMix64::new(seed ^ 0x0053_4855);
     let mut drop_rng = SplitMix64::new(seed ^ 0x0044_524f);
     let mut mem_rng = SplitMix64::new(seed ^ 0x004d_454d);

@@ -89,6 +89,53 @@ pub struct PolicyConfig {
     /// ([`super::normalize`]); None (checkpoints before issue 13): raw inputs.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub input_stats: Option<InputStats>,
+    /// Which steps of a window the router's input averages ([`RouterWindow`]).
+    #[serde(default, skip_serializing_if = "RouterWindow::is_mean")]
+    pub router_window: RouterWindow,
+}
+
+/// Which steps of a window the router's input r averages. Training windows run from a
+/// start step forward and every step of a window is scored; the runtime's context runs
+/// from the current step back, and only its newest step acts.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "kebab-case")]
+pub enum RouterWindow {
+    /// The paper: every valid step of the window. In training the coefficients that
+    /// steer a window's early steps are then computed from its later ones (their
+    /// future), which the runtime never has.
+    #[default]
+    Mean,
+    /// The window's first (oldest) step only: in training and in the runtime, the
+    /// coefficients that steer a step come from that step or one before it.
+    First,
+}
+
+impl RouterWindow {
+    fn is_mean(&self) -> bool {
+        *self == RouterWindow::Mean
+    }
+
+    pub fn name(self) -> &'static str {
+        match self {
+            RouterWindow::Mean => "mean",
+            RouterWindow::First => "first",
+        }
+    }
+
+    /// The steps (B, T) that the router averages, from the window's valid steps (B, T).
+    pub fn mask(self, valid: &Tensor) -> Result<Tensor> {
+        match self {
+            RouterWindow::Mean => Ok(valid.clone()),
+            RouterWindow::First => {
+                let (b, t) = valid.dims2()?;
+                let first = Tensor::ones((b, 1), valid.dtype(), valid.device())?;
+                if t == 1 {
+                    return Ok(first);
+                }
+                Ok(Tensor::cat(&[first, Tensor::zeros((b, t - 1), valid.dtype(), valid.device())?], 1)?)
+            }
+        }
+    }
 }
 
 /// Checkpoints written before the field existed were trained with the release's floor.
@@ -124,6 +171,7 @@ impl PolicyConfig {
             tap_block: None,
             min_std: DEFAULT_MIN_STD,
             input_stats: None,
+            router_window: RouterWindow::Mean,
         }
     }
 
@@ -172,6 +220,7 @@ impl PolicyConfig {
             tap_block: None,
             min_std: DEFAULT_MIN_STD,
             input_stats: None,
+            router_window: RouterWindow::Mean,
         }
     }
 
@@ -209,9 +258,9 @@ pub struct Inputs {
 }
 
 impl Inputs {
-    /// The router's input r: per-sample means over the window's valid steps (mask
-    /// (B, T), 1 = valid) of every camera's embedding, the text, mean joint and gripper,
-    /// standardised by `norm` (the policy's [`InputNorm`]).
+    /// The router's input r: per-sample means over the steps of `mask` ((B, T), 1 =
+    /// averaged; [`RouterWindow::mask`] picks them) of every camera's embedding, the
+    /// text, mean joint and gripper, standardised by `norm` (the policy's [`InputNorm`]).
     pub fn router_input(&self, mask: &Tensor, norm: &InputNorm) -> Result<Tensor> {
         let m = mask.unsqueeze(2)?; // (B, T, 1)
         let n = mask.sum_keepdim(1)?; // (B, 1)

@@ -290,8 +290,9 @@ impl PolicyRuntime {
             gripper: Tensor::from_vec(cat(&|s: &Step| &s.gripper), (1, t, cfg.gripper_dim), dev)?,
         };
         if self.steps.is_multiple_of(self.opts.t_syn) || self.coefficients.is_none() {
-            let mask = Tensor::ones((1, t), candle_core::DType::F32, dev)?;
-            let r = inputs.router_input(&mask, &self.loaded.policy.norm)?;
+            let valid = Tensor::ones((1, t), candle_core::DType::F32, dev)?;
+            let steps = cfg.router_window.mask(&valid)?;
+            let r = inputs.router_input(&steps, &self.loaded.policy.norm)?;
             self.coefficients = inference_coefficients(
                 &self.meta,
                 self.loaded.router.as_ref(),

@@ -84,9 +84,11 @@ impl ElementMask {
     }
 }
 
-/// AdamW over a fixed set of vars with a schedule and clipping.
+/// AdamW over a fixed set of vars with a schedule and clipping. The vars may come in
+/// groups whose learning rate is the schedule's times the group's scale (one AdamW per
+/// group; the clip's norm is over every group's gradients together).
 pub struct Trainer {
-    opt: AdamW,
+    opts: Vec<(AdamW, f64)>,
     vars: Vec<Var>,
     masks: Vec<ElementMask>,
     cfg: OptimConfig,
@@ -97,15 +99,32 @@ pub struct Trainer {
 
 impl Trainer {
     pub fn new(vars: Vec<Var>, cfg: OptimConfig, total_steps: usize) -> candle_core::Result<Self> {
-        let params = ParamsAdamW {
-            lr: cfg.schedule.lr_at(0, total_steps, cfg.lr),
-            beta1: cfg.beta1,
-            beta2: cfg.beta2,
-            eps: 1e-8,
-            weight_decay: cfg.weight_decay,
-        };
-        let opt = AdamW::new(vars.clone(), params)?;
-        Ok(Trainer { opt, vars, masks: Vec::new(), cfg, step: 0, total: total_steps, epoch: GradStats::default() })
+        Self::with_groups(vec![(vars, 1.0)], cfg, total_steps)
+    }
+
+    /// Groups of vars, each with its learning-rate scale (`(vars, 1.0)`: the schedule's rate).
+    pub fn with_groups(
+        groups: Vec<(Vec<Var>, f64)>,
+        cfg: OptimConfig,
+        total_steps: usize,
+    ) -> candle_core::Result<Self> {
+        let mut opts = Vec::new();
+        let mut vars = Vec::new();
+        for (group, scale) in groups {
+            if !(scale.is_finite() && scale > 0.0) {
+                candle_core::bail!("a learning-rate scale must be positive (got {scale})");
+            }
+            let params = ParamsAdamW {
+                lr: cfg.schedule.lr_at(0, total_steps, cfg.lr) * scale,
+                beta1: cfg.beta1,
+                beta2: cfg.beta2,
+                eps: 1e-8,
+                weight_decay: cfg.weight_decay,
+            };
+            opts.push((AdamW::new(group.clone(), params)?, scale));
+            vars.extend(group);
+        }
+        Ok(Trainer { opts, vars, masks: Vec::new(), cfg, step: 0, total: total_steps, epoch: GradStats::default() })
     }
 
     pub fn parameters(&self) -> usize {
@@ -132,11 +151,14 @@ impl Trainer {
         }
         let norm = clip_grad_norm(&mut grads, &self.vars, self.cfg.clip)
             .map_err(|e| candle_core::Error::Msg(e.to_string()))?;
-        self.opt.set_learning_rate(self.cfg.schedule.lr_at(self.step, self.total, self.cfg.lr));
+        let lr = self.cfg.schedule.lr_at(self.step, self.total, self.cfg.lr);
         let e = &mut self.epoch;
         e.steps += 1;
         if norm.is_finite() {
-            self.opt.step(&grads)?;
+            for (opt, scale) in &mut self.opts {
+                opt.set_learning_rate(lr * *scale);
+                opt.step(&grads)?;
+            }
             for m in &self.masks {
                 m.var.set(&m.trainable.where_cond(m.var.as_tensor(), &m.fixed)?)?;
             }
@@ -205,5 +227,21 @@ mod tests {
         let stray = ElementMask::new(other, Tensor::new(&[1u8], &Device::Cpu).expect("m")).expect("mask");
         let tr = Trainer::new(vec![w], OptimConfig::default(), 1).expect("trainer");
         assert!(tr.with_masks(vec![stray]).is_err(), "a mask on a var the trainer does not step");
+    }
+
+    #[test]
+    fn groups_step_at_their_scaled_rates() {
+        let var = |x: f32| Var::from_tensor(&Tensor::new(&[x], &Device::Cpu).expect("t")).expect("v");
+        let (a, b) = (var(1.0), var(1.0));
+        let cfg = OptimConfig { lr: 0.1, weight_decay: 0.0, ..Default::default() };
+        let mut tr = Trainer::with_groups(vec![(vec![a.clone()], 1.0), (vec![b.clone()], 0.1)], cfg.clone(), 10)
+            .expect("trainer");
+        assert_eq!(tr.parameters(), 2);
+        tr.step(&(a.as_tensor() + b.as_tensor()).expect("loss").sum_all().expect("sum")).expect("step");
+        // Adam's first step (cosine, at its start) moves every element by lr
+        let moved = |v: &Var| 1.0 - v.as_tensor().to_vec1::<f32>().expect("v")[0];
+        assert!((moved(&a) - 0.1).abs() < 1e-5, "{}", moved(&a));
+        assert!((moved(&b) - 0.01).abs() < 1e-5, "{}", moved(&b));
+        assert!(Trainer::with_groups(vec![(vec![a], 0.0)], cfg, 1).is_err(), "a zero scale is refused");
     }
 }

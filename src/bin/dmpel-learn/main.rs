@@ -13,6 +13,7 @@ use clap::{Args, Parser, Subcommand};
 use dmpel::learn::data::Manifest;
 use dmpel::learn::gmm::ActionChoice;
 use dmpel::learn::lifelong::{self, EvalConfig, LifelongConfig, Method, RouterGrowth, RunOptions, Selection};
+use dmpel::learn::policy::RouterWindow;
 use dmpel::learn::pretrain::{self, PretrainOptions};
 use dmpel::learn::probe::{self, Heldout, ProbeFile, ProbeOptions, DEFAULT_TARGETS};
 use dmpel::learn::render::RenderMeshes;
@@ -31,7 +32,7 @@ enum Command {
     /// Multitask behaviour cloning with full fine-tuning, encoders included
     Pretrain(PretrainArgs),
     /// Learn tasks one at a time from a pretrained policy (DMPEL or a baseline)
-    Lifelong(LifelongArgs),
+    Lifelong(Box<LifelongArgs>),
     /// Write the report (Markdown + SVG plots) of finished runs
     Report(ReportArgs),
     /// Ridge probe: cached image embeddings → low-dim state keys, R² on held-out demos
@@ -208,6 +209,14 @@ struct LifelongArgs {
     /// Override the pretrained policy's GMM std floor (stored in every checkpoint)
     #[arg(long)]
     min_std: Option<f64>,
+    /// Override which window steps the router averages (stored in every checkpoint);
+    /// default: the pretrained policy's (the paper's `mean`)
+    #[arg(long, value_enum)]
+    router_window: Option<RouterWindow>,
+    /// DMPEL: the router's learning rate while a task trains; default: --lr (the
+    /// schedule scales both alike)
+    #[arg(long)]
+    router_lr: Option<f64>,
     /// Run directory
     #[arg(short, long)]
     out: PathBuf,
@@ -318,6 +327,8 @@ fn lifelong_cmd(a: LifelongArgs) -> anyhow::Result<PathBuf> {
     c.prune_threshold = a.prune_threshold;
     c.prune_every = a.prune_every;
     c.min_std = a.min_std.map(check_min_std).transpose()?;
+    c.router_window = a.router_window;
+    c.router_lr = a.router_lr;
     let manifest = a.data.manifest(true)?;
     if a.selection == Selection::ClosedLoop && a.sim.is_none() {
         return Err(UsageError("--selection closed-loop needs --sim (the evaluator, tools/dmpel-sim)".into()).into());
@@ -431,7 +442,7 @@ fn main() -> ExitCode {
     let cli = Cli::parse();
     let out = match cli.command {
         Command::Pretrain(a) => pretrain_cmd(a),
-        Command::Lifelong(a) => lifelong_cmd(a),
+        Command::Lifelong(a) => lifelong_cmd(*a),
         Command::Report(a) => report_cmd(a),
         Command::Probe(a) => probe_cmd(a),
     };
