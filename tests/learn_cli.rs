@@ -464,6 +464,37 @@ fn tap_path_reproduces_cached_embeddings_and_trains_experts_in_clip_blocks() {
     assert!(flat(b).iter().any(|x| *x != 0.0), "the CLIP block's expert did not train");
     let pre = tensors(&st.pretrained, "model.safetensors");
     assert!(same(&t[&format!("{q}.weight")], &pre[&format!("{q}.weight")]), "the frozen CLIP weight changed");
+    // L2M on the tap path: its pool of rank-8 modulators in the CLIP blocks' q and v too
+    let run = st.root.join("run-tap-l2m");
+    let o = learn(&[
+        "lifelong",
+        "--method",
+        "l2m",
+        "--manifest",
+        s(&manifest),
+        "--pretrained",
+        s(&st.pretrained),
+        "--tap-block",
+        "1",
+        "--epochs",
+        "1",
+        "--lr",
+        "3e-3",
+        "--batch",
+        "16",
+        "--stop-after",
+        "1",
+        "-o",
+        s(&run),
+    ]);
+    ok(&o, "lifelong --method l2m --tap-block 1");
+    let t = tensors(&run.join("task-00"), "policy.safetensors");
+    assert_eq!(t[&format!("{q}.experts.29.a")].dims(), [64, 8], "L2M's pool in the CLIP block's q");
+    assert!(
+        (0..30).any(|j| flat(&t[&format!("{q}.experts.{j}.b")]).iter().any(|x| *x != 0.0)),
+        "no modulator of the CLIP block trained"
+    );
+    assert!(same(&t[&format!("{q}.weight")], &pre[&format!("{q}.weight")]), "L2M: the frozen CLIP weight changed");
     // the tap run needs tapped caches: the plain ones are refused
     let o = learn(&[
         "lifelong",
@@ -650,7 +681,7 @@ fn runtime_matches_training_path(st: &Setup, stats: &dmpel::learn::normalize::In
             &Device::Cpu,
         )
         .expect("batch");
-        let c = inference_coefficients(&meta, loaded.router.as_ref(), None, &b.router_input, 0, None)
+        let c = inference_coefficients(&meta, loaded.router.as_ref(), None, None, &b.router_input, 0, None)
             .expect("coefficients");
         let out = loaded.policy.forward(&b.inputs, c.as_ref(), None).expect("forward");
         let want: Vec<f32> =
@@ -924,4 +955,133 @@ fn tail_paper_keeps_a_full_copy_of_state_fusion_and_head_per_task() {
     assert!(max_diff(&actions("task-02", 2), &a0) > 1e-6, "the slot changes nothing");
     // --resume ends where the uninterrupted run ended, copies included
     assert_resume_matches(&st.root, "tail-paper", &[], &run, &ck[2], &|k| format!("tail/copy-{k:02}.safetensors"));
+}
+
+/// L2M: a pool of 30 rank-8 modulators in vision and temporal only, and their keys, all
+/// trained on every task (the parameter count is the pool and the keys, also their
+/// storage); every base weight bit-identical to the pretrained one. No task id at
+/// evaluation: the runtime on raw frames retrieves the modulator the training path
+/// retrieves for the same window (whatever slot it is given), and the pull loss moved
+/// the keys towards the queries of the task they trained on. `--resume` ends where an
+/// uninterrupted run ends.
+#[test]
+fn l2m_trains_its_pool_and_keys_and_retrieves_without_the_task_id() {
+    use dmpel::learn::data::{cache_batch, samples, Manifest, Sample, Source, TaskData};
+    use dmpel::learn::gmm::ActionChoice;
+    use dmpel::learn::l2m::{query, Keys, L2mConfig, POOL};
+    use dmpel::learn::runtime::{PolicyRuntime, RuntimeOptions};
+    let st = setup();
+    let pre = tensors(&st.pretrained, "model.safetensors");
+    let run = st.root.join("run-l2m");
+    ok(&lifelong("l2m", &run, &[]), "l2m");
+    let ck: Vec<HashMap<String, Tensor>> =
+        (0..3).map(|k| tensors(&run.join(format!("task-{k:02}")), "policy.safetensors")).collect();
+    let pooled = |n: &str| n.contains(".experts.");
+    for (name, t) in &ck[2] {
+        if !pooled(name) && name != "l2m.keys" {
+            assert!(same(t, &pre[name]), "{name} changed");
+        }
+    }
+    // the pool: 30 experts in every vision and temporal layer, none elsewhere, rank 8
+    let experts = |prefix: &str| ck[2].keys().filter(|n| n.starts_with(prefix) && n.ends_with(".a")).count();
+    for layer in
+        ["vision.agentview_rgb.", "vision.eye_in_hand_rgb.", "temporal.layers.0.attn.q.", "temporal.layers.1.attn.v."]
+    {
+        assert_eq!(experts(layer), POOL, "{layer}");
+    }
+    for prefix in ["text.", "state.", "fusion.", "head."] {
+        assert_eq!(experts(prefix), 0, "{prefix} has modulators");
+    }
+    assert_eq!(ck[2]["temporal.layers.0.attn.q.experts.29.a"].dims()[1], 8, "rank");
+    // all of the pool and the keys train on every task (not only the newest expert)
+    let moved = |a: &HashMap<String, Tensor>, b: &HashMap<String, Tensor>, name: &str| !same(&a[name], &b[name]);
+    for k in 1..3 {
+        assert!(moved(&ck[k - 1], &ck[k], "l2m.keys"), "task {k}: the keys did not move");
+        let changed = ck[k].keys().filter(|n| pooled(n) && moved(&ck[k - 1], &ck[k], n)).count();
+        assert!(changed > 0, "task {k}: no modulator trained");
+    }
+    assert!(
+        ck[0].iter().any(|(n, t)| pooled(n) && n.ends_with(".b") && flat(t).iter().any(|x| *x != 0.0)),
+        "no modulator's B trained on task 0"
+    );
+    let (meta, loaded) = load_lifelong(&run.join("task-02"), &Device::Cpu).expect("load");
+    assert!(!meta.oracle && !meta.fixed_coefficients);
+    assert_eq!(meta.policy.rank, 8);
+    let cfg = L2mConfig { pool: POOL, width: 2 * meta.policy.embed };
+    assert_eq!(meta.l2m.as_ref(), Some(&cfg));
+    assert_eq!(ck[2]["l2m.keys"].dims(), [POOL, cfg.width]);
+    let pool: usize = ck[2].iter().filter(|(n, _)| pooled(n)).map(|(_, t)| t.elem_count()).sum();
+    let n = (pool + POOL * cfg.width) as u64;
+    let res = read_json(&run.join("results.json"));
+    let list = |key: &str| -> Vec<u64> {
+        let v = if key == "trainable" { &res["params"]["trainable"] } else { &res[key] };
+        v.as_array().expect(key).iter().map(|v| v.as_u64().expect("n")).collect()
+    };
+    assert_eq!(list("trainable"), [n; 3], "the pool and the keys train");
+    assert_eq!(list("storage_bytes"), [4 * n; 3], "the pool and the keys, f32");
+    assert_eq!(res["experts"][2], serde_json::json!([30, 0, 0, 0, 30, 0]));
+    let act = &res["activation"][1];
+    assert_eq!(act[0].as_array().expect("vision").len(), POOL);
+    let share: f64 = act[4].as_array().expect("temporal").iter().map(|v| v.as_f64().expect("x")).sum();
+    assert!((share - 1.0).abs() < 1e-9, "every window retrieves one modulator: {share}");
+    let used = act[4].as_array().expect("temporal").iter().filter(|v| v.as_f64().expect("x") > 0.0).count();
+    assert!(used >= 2, "every window of task 1 retrieves the same modulator: the queries do not select");
+    // the runtime on task 1's frames, slot 0 or 2 given, retrieves what the training path
+    // does for the same window, and acts as it does
+    let keys = loaded.keys.as_ref().expect("keys");
+    let manifest = Manifest::load(&st.manifest).expect("manifest");
+    let task = TaskData::load(&manifest.tasks[1], &meta.policy, Source::Cache).expect("task");
+    let frames = Frames::episode0(&manifest.tasks[1].prepared);
+    let (t, len, d) = (meta.policy.context, task.episodes[0].len, POOL);
+    let mut rts: Vec<PolicyRuntime> = [0, 2]
+        .iter()
+        .map(|&slot| {
+            let mut rt = PolicyRuntime::load(&run.join("task-02"), RuntimeOptions::default()).expect("runtime");
+            rt.reset(TASKS[1], slot).expect("reset");
+            rt
+        })
+        .collect();
+    let (mut checked, mut worst) = (0, 0f32);
+    for s in 0..len {
+        let got: Vec<[f32; 7]> = rts.iter_mut().map(|rt| frames.act(rt, s)).collect();
+        let c: Vec<Vec<f32>> = rts.iter().map(|rt| rt.last_coefficients().expect("coefficients")).collect();
+        assert_eq!(c[0], c[1], "step {s}: the slot changed the retrieval");
+        if s + 1 < t {
+            continue;
+        }
+        let b = cache_batch(
+            &[&task],
+            &[Sample { task: 0, episode: 0, start: s + 1 - t }],
+            &[1],
+            &meta.policy,
+            &Device::Cpu,
+        )
+        .expect("batch");
+        let q = query(&loaded.policy, &b.inputs, &meta.policy.router_window.mask(&b.mask).expect("mask")).expect("q");
+        let j = keys.select(&q).expect("select")[0];
+        let want: Vec<f32> = (0..6 * d).map(|i| if i == j || i == 4 * d + j { 1.0 } else { 0.0 }).collect();
+        assert_eq!(c[0], want, "step {s}: the runtime retrieves another modulator than {j}");
+        let cw = Tensor::from_vec(want, (1, 6 * d), &Device::Cpu).expect("c");
+        let out = loaded.policy.forward(&b.inputs, Some(&cw), None).expect("forward");
+        let a: Vec<f32> =
+            out.action(t - 1, ActionChoice::Mode, None).and_then(|a| Ok(a.flatten_all()?.to_vec1()?)).expect("a");
+        worst = worst.max(max_diff(&got[0], &a));
+        checked += 1;
+    }
+    assert!(checked >= 5, "{checked} windows compared");
+    assert!(worst < 1e-4, "runtime and training path act differently by {worst}");
+    // the pull: task 1's training windows are nearer their retrieved keys after task 1
+    // than before it
+    let (_, before) = load_lifelong(&run.join("task-00"), &Device::Cpu).expect("load task-00");
+    let (_, after) = load_lifelong(&run.join("task-01"), &Device::Cpu).expect("load task-01");
+    let b = cache_batch(&[&task], &samples(0, &task, None), &[1], &meta.policy, &Device::Cpu).expect("batch");
+    let q = query(&loaded.policy, &b.inputs, &meta.policy.router_window.mask(&b.mask).expect("mask")).expect("q");
+    let nearest = |k: &Keys| -> f64 {
+        let s: Vec<Vec<f32>> = k.similarity(&q).and_then(|s| Ok(s.to_vec2()?)).expect("similarity");
+        s.iter().map(|r| r.iter().fold(f32::MIN, |a, &b| a.max(b)) as f64).sum::<f64>() / s.len() as f64
+    };
+    let (c0, c1) = (nearest(before.keys.as_ref().expect("keys")), nearest(after.keys.as_ref().expect("keys")));
+    assert!(c1 > c0, "the pull did not move the keys towards task 1's queries: cos {c0} -> {c1}");
+    // --resume ends where the uninterrupted run ended, the keys included
+    assert_resume_matches(&st.root, "l2m", &[], &run, &ck[2], &|k| format!("task-{k:02}/policy.json"));
 }

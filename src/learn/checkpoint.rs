@@ -6,7 +6,8 @@
 //!   `model.safetensors` (the encoders under `encoders.clip.`, then the policy) and
 //!   `tokenizer.json`. This is the layout `cache-embeddings --weights` reads.
 //! - A lifelong checkpoint (after a task, or an evaluated epoch): `policy.json`
-//!   ([`PolicyMeta`]) and `policy.safetensors` (base weights, every expert, the router).
+//!   ([`PolicyMeta`]) and `policy.safetensors` (base weights, every expert, the router,
+//!   L2M's keys).
 //!   The frozen encoders stay in the pretrained checkpoint it names.
 
 use std::collections::HashMap;
@@ -17,6 +18,7 @@ use candle_core::{DType, Device, Tensor};
 use candle_nn::{VarBuilder, VarMap};
 use serde::{Deserialize, Serialize};
 
+use super::l2m::{Keys, L2mConfig};
 use super::lora::Expert;
 use super::policy::{Policy, PolicyConfig};
 use super::router::{Router, RouterConfig};
@@ -80,6 +82,10 @@ pub struct PolicyMeta {
     /// ([`super::tail`]).
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub tail_copies: Vec<PathBuf>,
+    /// L2M: the sizes of the modulators' keys (`l2m.keys` in `policy.safetensors`); the
+    /// runtime retrieves the modulator of the most similar key ([`super::l2m`]).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub l2m: Option<L2mConfig>,
     /// The pretrained checkpoint holding the frozen encoders (absolute path) and the
     /// SHA-256 of its weights.
     pub encoder: PathBuf,
@@ -129,11 +135,12 @@ pub fn load_varmap(vm: &VarMap, tensors: &HashMap<String, Tensor>, file: &Path) 
     Ok(())
 }
 
-/// A policy with its var map (base weights as `Var`s) and router.
+/// A policy with its var map (base weights as `Var`s), router and L2M's keys.
 pub struct Loaded {
     pub varmap: VarMap,
     pub policy: Policy,
     pub router: Option<Router>,
+    pub keys: Option<Keys>,
 }
 
 /// A fresh policy of `cfg` on a new var map (weights as constructed; call
@@ -170,7 +177,7 @@ pub fn load_pretrained(
         candle_core::safetensors::load(&w, device).with_context(|| format!("{}: cannot read", w.display()))?;
     let (varmap, policy) = build(&cfg.policy, device)?;
     load_varmap(&varmap, &tensors, &w)?;
-    Ok((cfg, Loaded { varmap, policy, router: None }))
+    Ok((cfg, Loaded { varmap, policy, router: None, keys: None }))
 }
 
 pub fn read_meta(dir: &Path) -> anyhow::Result<PolicyMeta> {
@@ -214,7 +221,11 @@ pub fn load_lifelong(dir: &Path, device: &Device) -> anyhow::Result<(PolicyMeta,
         }
         None => None,
     };
-    Ok((meta, Loaded { varmap, policy, router }))
+    let keys = match &meta.l2m {
+        Some(c) => Some(Keys::load(&tensors, c).with_context(|| format!("{}: L2M's keys", w.display()))?),
+        None => None,
+    };
+    Ok((meta, Loaded { varmap, policy, router, keys }))
 }
 
 /// Writes a lifelong checkpoint folder atomically.
@@ -226,6 +237,11 @@ pub fn save_lifelong(dir: &Path, meta: &PolicyMeta, loaded: &Loaded) -> anyhow::
     if let Some(r) = &loaded.router {
         for (k, v) in r.named_vars() {
             tensors.insert(format!("router.{k}"), v.as_tensor().clone());
+        }
+    }
+    if let Some(keys) = &loaded.keys {
+        for (k, v) in keys.named_vars() {
+            tensors.insert(format!("{}{k}", super::l2m::PREFIX), v.as_tensor().clone());
         }
     }
     let json = serde_json::to_string_pretty(meta)?;

@@ -13,6 +13,7 @@
 //! | `tail` | a new LoRA set per task on every layer, chosen by the oracle task id | one-hot at the task |
 //! | `tail-paper` | TAIL as the paper defines it: a new LoRA set per task in vision, text, temporal, and a full copy of state, fusion, head per task ([`super::tail`]) | one-hot at the task |
 //! | `iscil` | as `tail` (a LoRA set per task, one-hot at the task), then 20 K-means prototypes of the task's context embeddings ([`super::iscil`]) | one-hot at the skill of the nearest prototype (no task id) |
+//! | `l2m` | a pool of 30 rank-8 LoRA modulators in vision and temporal and their keys, all of them on every task ([`super::l2m`]) | one-hot at the modulator whose key is most similar to the state-token query (no task id) |
 //! | `packnet` | the still-free elements of every weight matrix; then 25% of them kept, retrained, frozen ([`super::packnet`]); task i evaluated with the elements of tasks ≤ i | – |
 //! | `multitask` | every base weight, all tasks at once (the upper bound) | – |
 //!
@@ -36,6 +37,7 @@ use super::data::{cache_batch, samples, shuffle, Batch, Manifest, Sample, Source
 use super::ewc::Ewc;
 use super::gmm::ActionChoice;
 use super::iscil::{self, Skills};
+use super::l2m::{self, Keys, L2mConfig};
 use super::packnet::{self, PackNet, Trains};
 use super::policy::{Policy, RouterWindow, SUBMODULES};
 use super::render::RenderMeshes;
@@ -60,6 +62,7 @@ pub enum Method {
     Tail,
     TailPaper,
     Iscil,
+    L2m,
     Packnet,
     Multitask,
 }
@@ -76,6 +79,7 @@ impl Method {
             Method::Tail => "tail",
             Method::TailPaper => "tail-paper",
             Method::Iscil => "iscil",
+            Method::L2m => "l2m",
             Method::Packnet => "packnet",
             Method::Multitask => "multitask",
         }
@@ -87,12 +91,15 @@ impl Method {
             Method::SeqftFull | Method::Er | Method::Ewc | Method::Packnet | Method::Multitask => &[0, 1, 2, 3, 4, 5],
             Method::SeqftFrozen => &[2, 3, 4, 5],
             Method::TailPaper => &tail::COPIED,
-            Method::Dmpel | Method::SeqftLora | Method::Tail | Method::Iscil => &[],
+            Method::Dmpel | Method::SeqftLora | Method::Tail | Method::Iscil | Method::L2m => &[],
         }
     }
 
     fn uses_experts(self) -> bool {
-        matches!(self, Method::Dmpel | Method::SeqftLora | Method::Tail | Method::TailPaper | Method::Iscil)
+        matches!(
+            self,
+            Method::Dmpel | Method::SeqftLora | Method::Tail | Method::TailPaper | Method::Iscil | Method::L2m
+        )
     }
 }
 
@@ -314,7 +321,8 @@ pub struct TaskState {
     pub er_bytes: usize,
     pub replay_loss: Vec<f64>,
     /// Mean coefficient per sub-module and expert on this task's training windows under the KEPT
-    /// checkpoint's router (the chosen epoch, before coefficient replay).
+    /// checkpoint's router (the chosen epoch, before coefficient replay); L2M: the share of
+    /// the windows that retrieve each modulator under the kept keys.
     pub activation: Vec<Vec<f64>>,
     /// Experts per sub-module after this task (after pruning).
     #[serde(default)]
@@ -326,7 +334,8 @@ pub struct TaskState {
     pub retrain_loss: Vec<f64>,
     /// What the method stores beyond the policy's weights after this task (PackNet: the
     /// mask files of every task so far; IsCiL: the prototype files; tail-paper: every
-    /// task's copy of state, fusion and head), bytes.
+    /// task's copy of state, fusion and head; L2M: its pool of modulators and their keys,
+    /// f32, which live in `policy.safetensors`), bytes.
     #[serde(default)]
     pub storage_bytes: usize,
     pub wall_s: f64,
@@ -336,10 +345,22 @@ fn task_dir(run: &Path, slot: usize) -> PathBuf {
     run.join(format!("task-{slot:02}"))
 }
 
-/// Router input of a batch and the coefficients for `method`.
+/// L2M on a batch: the query of every window, the modulator it retrieves, and the
+/// coefficients (one-hot at it in the pool's groups).
+fn l2m_choice(policy: &Policy, keys: &Keys, batch: &Batch) -> anyhow::Result<(Tensor, Vec<usize>, Tensor)> {
+    let steps = policy.cfg.router_window.mask(&batch.mask)?;
+    let q = l2m::query(policy, &batch.inputs, &steps)?;
+    let chosen = keys.select(&q)?;
+    let c = l2m::coefficients(&chosen, &policy.experts_per_group(), batch.mask.device())?;
+    Ok((q, chosen, c))
+}
+
+/// Router input of a batch and the coefficients for `method` (L2M: from `l2m`, the
+/// policy and its keys).
 fn coefficients(
     method: Method,
     router: Option<&Router>,
+    l2m: Option<(&Policy, &Keys)>,
     batch: &Batch,
     d: usize,
     dropout: Option<&mut SplitMix64>,
@@ -347,6 +368,10 @@ fn coefficients(
     let b = batch.slots.len();
     let dev = batch.mask.device();
     match method {
+        Method::L2m => {
+            let (policy, keys) = l2m.context("L2M needs the policy and its keys")?;
+            Ok((Some(l2m_choice(policy, keys, batch)?.2), None))
+        }
         Method::Dmpel => {
             let router = router.context("DMPEL needs a router")?;
             // the clean coefficients are what replay stores; training sees them after dropout
@@ -379,11 +404,14 @@ fn one_hot(experts: &[usize], d: usize, dev: &Device) -> anyhow::Result<Tensor> 
 }
 
 /// Coefficients for inference (the runtime): the same rules without dropout; IsCiL's
-/// from the skill retrieved by `skills` (the checkpoint's prototypes).
+/// from the skill retrieved by `skills` (the checkpoint's prototypes); L2M's from the
+/// modulator whose key is most similar to the query (`l2m`: the keys and the query of
+/// [`l2m::query`]).
 pub fn inference_coefficients(
     meta: &PolicyMeta,
     router: Option<&Router>,
     skills: Option<&Skills>,
+    l2m: Option<(&Keys, &Tensor)>,
     r: &Tensor,
     slot: usize,
     top_k: Option<usize>,
@@ -393,6 +421,13 @@ pub fn inference_coefficients(
         return Ok(None);
     }
     let m = SUBMODULES.len();
+    if let Some((keys, q)) = l2m {
+        let sizes = if meta.experts_per_group.is_empty() { vec![d; m] } else { meta.experts_per_group.clone() };
+        return Ok(Some(l2m::coefficients(&keys.select(q)?, &sizes, r.device())?));
+    }
+    if meta.l2m.is_some() {
+        bail!("an L2M checkpoint's coefficients need its keys and the query");
+    }
     if let Some(s) = skills {
         return Ok(Some(one_hot(&s.retrieve(&iscil::context(r, &meta.policy)?)?, d, r.device())?));
     }
@@ -562,6 +597,14 @@ pub fn run(opts: &RunOptions, log: &dyn Fn(String)) -> anyhow::Result<PathBuf> {
     if let Some(w) = cfg.router_window {
         base.policy.cfg.router_window = w;
     }
+    if cfg.method == Method::L2m {
+        // L2M's modulators have rank 8 everywhere: the same base weights (the var map's),
+        // expert libraries of that rank
+        let mut pc = base.policy.cfg.clone();
+        pc.rank = l2m::RANK;
+        pc.rank_clip = l2m::RANK;
+        base.policy = Policy::new(pc, candle_nn::VarBuilder::from_varmap(&base.varmap, DType::F32, &ctx.dev))?;
+    }
     let pcfg = base.policy.cfg.clone();
     let t_load = Instant::now();
     let tasks = opts
@@ -583,6 +626,7 @@ pub fn run(opts: &RunOptions, log: &dyn Fn(String)) -> anyhow::Result<PathBuf> {
         packnet_masks: Vec::new(),
         iscil_prototypes: Vec::new(),
         tail_copies: Vec::new(),
+        l2m: None,
         encoder: pretrained.clone(),
         encoder_sha256: encoder_sha,
         image_size,
@@ -639,19 +683,27 @@ fn split_samples(cfg: &LifelongConfig, slot: usize, t: &TaskData) -> (Vec<Sample
     (samples(slot, t, Some(&train)), samples(slot, t, Some(&held)))
 }
 
+/// Held-out NLL of `st` (its policy, router and keys) under `method`'s coefficients.
 fn heldout_nll(
-    policy: &Policy,
+    st: &Loaded,
     method: Method,
-    router: Option<&Router>,
     tasks: &[&TaskData],
     slots: &[usize],
     held: &[Sample],
     dev: &Device,
 ) -> anyhow::Result<f64> {
+    let policy = &st.policy;
     let (mut sum, mut n) = (0.0, 0.0);
     for chunk in held.chunks(64) {
         let b = cache_batch(tasks, chunk, slots, &policy.cfg, dev)?;
-        let (c, _) = coefficients(method, router, &b, policy.experts(), None)?;
+        let (c, _) = coefficients(
+            method,
+            st.router.as_ref(),
+            st.keys.as_ref().map(|k| (policy, k)),
+            &b,
+            policy.experts(),
+            None,
+        )?;
         let out = policy.forward(&b.inputs, c.as_ref(), None)?;
         let (s, k) = out.nll_sum(&b.actions, &b.mask)?;
         sum += s;
@@ -687,6 +739,19 @@ fn learn_task(
             let pre =
                 candle_core::safetensors::load(&w, dev).with_context(|| format!("{}: cannot read", w.display()))?;
             tail::set_vars(&tail::copied_vars(&st.varmap)?, &pre, &w)?;
+        }
+        Method::L2m => {
+            // the whole pool before the first task; later tasks train the same pool
+            if st.policy.experts() == 0 {
+                for j in 0..l2m::POOL {
+                    st.policy
+                        .add_experts_in(&l2m::ADAPTED, seed ^ (j as u64 + 1).wrapping_mul(0x2545_F491_4F6C_DD1D))?;
+                }
+            }
+            if st.keys.is_none() {
+                st.keys = Some(Keys::new(&L2mConfig::new(&st.policy.cfg), seed ^ 0x4c32_4d4b, dev)?);
+            }
+            meta.l2m = st.keys.as_ref().map(Keys::config);
         }
         Method::SeqftLora => {
             if st.policy.experts() == 0 {
@@ -771,6 +836,11 @@ fn learn_task(
     } else {
         vars.extend(trained_base.iter().map(|(_, v)| v.clone()));
     }
+    if method == Method::L2m {
+        // the whole pool (the newest experts too: none is left newest) and the keys
+        vars.extend(st.policy.thaw_experts()?);
+        vars.extend(st.keys.as_ref().context("L2M's keys")?.named_vars().into_iter().map(|(_, v)| v));
+    }
     vars.extend(st.policy.expert_vars());
     let router_vars: Vec<Var> =
         st.router.as_ref().map(|r| r.named_vars().into_iter().map(|(_, v)| v).collect()).unwrap_or_default();
@@ -817,10 +887,19 @@ fn learn_task(
                 }
             }
             let b = cache_batch(&refs, &picks, &slots, &st.policy.cfg, dev)?;
-            let (c, _) = coefficients(method, st.router.as_ref(), &b, d, Some(&mut drop_rng))?;
+            let (c, pull) = match (method, st.keys.as_ref()) {
+                (Method::L2m, Some(keys)) => {
+                    let (q, chosen, c) = l2m_choice(&st.policy, keys, &b)?;
+                    (Some(c), Some(keys.pull_loss(&q, &chosen)?))
+                }
+                _ => (coefficients(method, st.router.as_ref(), None, &b, d, Some(&mut drop_rng))?.0, None),
+            };
             let out = st.policy.forward(&b.inputs, c.as_ref(), Some(&mut drop_rng))?;
             let mut loss = out.nll(&b.actions, &b.mask)?;
             sum += loss.to_scalar::<f32>()? as f64;
+            if let Some(pull) = pull {
+                loss = (loss + (pull * l2m::PULL)?)?;
+            }
             if method == Method::Ewc && ewc.is_active() {
                 loss = (loss + ewc.penalty(&trained_base)?)?;
             }
@@ -864,7 +943,7 @@ fn learn_task(
                     rates[0]
                 }
                 Selection::HeldoutNll => {
-                    let nll = heldout_nll(&st.policy, method, st.router.as_ref(), &refs, &slots, &held, dev)?;
+                    let nll = heldout_nll(&st, method, &refs, &slots, &held, dev)?;
                     log(format!("  held-out NLL {nll:.4}"));
                     let dir = tmp.join(format!("epoch-{epoch:02}"));
                     let mut m = meta.clone();
@@ -929,6 +1008,29 @@ fn learn_task(
             .iter()
             .map(|p| std::fs::metadata(p).map(|m| m.len() as usize))
             .sum::<std::io::Result<usize>>()?;
+    }
+    // 4b''. L2M: which modulator the kept keys retrieve on the task's training windows
+    // (the activation figure), and the pool and keys as the method's storage (f32)
+    if method == Method::L2m {
+        let keys = st.keys.as_ref().context("L2M's keys")?;
+        let offsets: Vec<usize> = sizes.iter().scan(0, |a, &n| Some(std::mem::replace(a, *a + n))).collect();
+        for chunk in train.chunks(cfg.batch) {
+            let b = cache_batch(&refs, chunk, &slots, &st.policy.cfg, dev)?;
+            for j in l2m_choice(&st.policy, keys, &b)?.1 {
+                for g in (0..SUBMODULES.len()).filter(|&g| sizes[g] > j) {
+                    c_total[offsets[g] + j] += 1.0;
+                }
+                c_count += 1;
+            }
+        }
+        let pool: usize = st.policy.expert_tensors().values().map(|t| t.elem_count()).sum();
+        let key_count: usize = keys.named_vars().iter().map(|(_, v)| v.elem_count()).sum();
+        ts.storage_bytes = 4 * (pool + key_count);
+        let used: Vec<usize> = (0..sizes[l2m::ADAPTED[0]]).filter(|&j| c_total[j] > 0.0).collect();
+        log(format!(
+            "  L2M: modulators retrieved on the task's windows {used:?}; pool and keys {} bytes",
+            ts.storage_bytes
+        ));
     }
     // 4c. PackNet: the task's share of the free elements, retrained, then its mask file
     if let Some(p) = pack.as_mut().filter(|_| method == Method::Packnet) {
@@ -1106,13 +1208,14 @@ fn packnet_retrain(
     Ok(losses)
 }
 
-/// Every parameter: base weights, experts, router.
+/// Every parameter: base weights, experts, router, L2M's keys.
 fn total_params(st: &Loaded) -> anyhow::Result<usize> {
     let base: usize = super::checkpoint::varmap_tensors(&st.varmap)?.values().map(|t| t.elem_count()).sum();
     let experts: usize = st.policy.expert_tensors().values().map(|t| t.elem_count()).sum();
     let router: usize =
         st.router.as_ref().map(|r| r.named_vars().iter().map(|(_, v)| v.elem_count()).sum()).unwrap_or(0);
-    Ok(base + experts + router)
+    let keys: usize = st.keys.as_ref().map(|k| k.named_vars().iter().map(|(_, v)| v.elem_count()).sum()).unwrap_or(0);
+    Ok(base + experts + router + keys)
 }
 
 /// Records the policy's library sizes in its checkpoint description.
@@ -1224,7 +1327,7 @@ fn multitask(ctx: &Ctx, all: &[TaskData], mut st: Loaded, meta: &mut PolicyMeta)
                 }
                 Selection::HeldoutNll => {
                     save_lifelong(&dir, meta, &st)?;
-                    -heldout_nll(&st.policy, Method::Multitask, None, &refs, &slots, &held, dev)?
+                    -heldout_nll(&st, Method::Multitask, &refs, &slots, &held, dev)?
                 }
                 Selection::Last => 0.0,
             };
@@ -1326,13 +1429,15 @@ fn write_results(ctx: &Ctx, all: &[TaskData], manifest: &Manifest) -> anyhow::Re
             .collect::<Vec<_>>()
             .into();
     }
-    if matches!(cfg.method, Method::Packnet | Method::Iscil | Method::TailPaper) {
+    if matches!(cfg.method, Method::Packnet | Method::Iscil | Method::TailPaper | Method::L2m) {
         res["storage_bytes"] = states.iter().map(|s| s.storage_bytes).collect::<Vec<_>>().into();
+    }
+    if matches!(cfg.method, Method::Dmpel | Method::L2m) {
+        res["activation"] = states.iter().map(|s| s.activation.clone()).collect::<Vec<_>>().into();
     }
     if cfg.method == Method::Dmpel {
         res["replay_bytes"] = states.iter().map(|s| s.replay_bytes).collect::<Vec<_>>().into();
         res["er_bytes"] = states.iter().map(|s| s.er_bytes).collect::<Vec<_>>().into();
-        res["activation"] = states.iter().map(|s| s.activation.clone()).collect::<Vec<_>>().into();
         res["replay_loss"] = states.iter().map(|s| s.replay_loss.clone()).collect::<Vec<_>>().into();
         if let Some(Some(v)) = reports.last() {
             if let Some(c) = v.get("coefficients").filter(|c| !c.is_null()) {

@@ -121,6 +121,30 @@ impl ExpertLibrary {
         Ok(())
     }
 
+    /// Makes every expert trainable (L2M's pool, which trains on every task): the newest
+    /// is frozen first, then each expert's tensors become `Var`s (copies of its values)
+    /// that the library keeps as that expert's tensors, so a trainer stepping the returned
+    /// Vars (A, B and b of every expert, in library order) moves the experts. They stay in
+    /// [`ExpertLibrary::frozen`]'s list; [`ExpertLibrary::freeze_newest`] leaves them be.
+    pub fn thaw_all(&mut self) -> Result<Vec<Var>> {
+        self.freeze_newest()?;
+        let mut vars = Vec::new();
+        for e in &mut self.frozen {
+            let a = Var::from_tensor(&e.a.copy()?)?;
+            let b = Var::from_tensor(&e.b.copy()?)?;
+            e.a = a.as_tensor().clone();
+            e.b = b.as_tensor().clone();
+            vars.push(a);
+            vars.push(b);
+            if let Some(bias) = &e.bias {
+                let v = Var::from_tensor(&bias.copy()?)?;
+                e.bias = Some(v.as_tensor().clone());
+                vars.push(v);
+            }
+        }
+        Ok(vars)
+    }
+
     /// Freezes the newest expert in place (end of a task).
     pub fn freeze_newest(&mut self) -> Result<()> {
         if let Some(e) = self.newest.take() {

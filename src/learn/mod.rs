@@ -21,6 +21,7 @@
 //! | [`replay`] | the coefficient-replay buffer: f16 inputs, top-k (index, f16) coefficients, saved as MCAP |
 //! | [`ewc`] | online EWC: Fisher accumulation, consolidation, the quadratic penalty, safetensors state |
 //! | [`iscil`] | IsCiL's retrieval: seeded K-means prototypes (faer) of each skill's context embeddings, nearest-prototype skill per step |
+//! | [`l2m`] | L2M: a pool of LoRA modulators with learnable keys, top-1 by cosine similarity to the state-token query, the pull loss |
 //! | [`tail`] | TAIL as the paper defines it: per-task full copies of state encoder, fusion and head, one file per task, selected by slot |
 //! | [`packnet`] | PackNet: per-element task ownership, pruning by magnitude, bit-packed mask files, each task's view of the weights |
 //! | [`schedule`] | learning-rate schedules (cosine, one-cycle) and gradient-norm clipping |
@@ -51,6 +52,7 @@ pub mod film;
 pub mod frozen;
 pub mod gmm;
 pub mod iscil;
+pub mod l2m;
 pub mod lifelong;
 pub mod lora;
 pub mod normalize;

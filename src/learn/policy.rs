@@ -531,6 +531,16 @@ impl Policy {
         Ok(())
     }
 
+    /// Makes every expert of every layer trainable (L2M's pool); returns their Vars
+    /// ([`super::lora::ExpertLibrary::thaw_all`]).
+    pub fn thaw_experts(&mut self) -> Result<Vec<Var>> {
+        let mut vars = Vec::new();
+        for (_, l) in self.lora_layers_mut() {
+            vars.extend(l.library.thaw_all()?);
+        }
+        Ok(vars)
+    }
+
     /// The trainable expert tensors (the newest expert of every layer).
     pub fn expert_vars(&mut self) -> Vec<Var> {
         self.lora_layers_mut().into_iter().flat_map(|(_, l)| l.library.trainable_vars()).collect()

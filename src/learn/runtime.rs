@@ -4,7 +4,8 @@
 //! It keeps the last T steps, runs the frozen encoders on the raw frames with exactly the
 //! embedding cache's preprocessing (same flip, size and normalisation, and the cache's
 //! f16 rounding when the caches were f16), recomputes the router's coefficients every
-//! `t_syn` steps (reusing them in between), and returns the newest step's action read from
+//! `t_syn` steps (reusing them in between; IsCiL's skill and L2M's modulator are
+//! retrieved then too), and returns the newest step's action read from
 //! the GMM as [`RuntimeOptions::action`] says (default: the mean of the likeliest mode).
 //! Its inputs are raw; the policy standardises them with the checkpoint's statistics,
 //! exactly as in training ([`super::normalize`]).
@@ -102,6 +103,7 @@ impl PolicyRuntime {
                 packnet_masks: Vec::new(),
                 iscil_prototypes: Vec::new(),
                 tail_copies: Vec::new(),
+                l2m: None,
                 encoder: checkpoint_dir.to_path_buf(),
                 encoder_sha256: String::new(),
                 image_size: pc.image_size,
@@ -293,10 +295,16 @@ impl PolicyRuntime {
             let valid = Tensor::ones((1, t), candle_core::DType::F32, dev)?;
             let steps = cfg.router_window.mask(&valid)?;
             let r = inputs.router_input(&steps, &self.loaded.policy.norm)?;
+            // L2M: the query from the same steps, as in training
+            let query = match &self.loaded.keys {
+                Some(_) => Some(super::l2m::query(&self.loaded.policy, &inputs, &steps)?),
+                None => None,
+            };
             self.coefficients = inference_coefficients(
                 &self.meta,
                 self.loaded.router.as_ref(),
                 self.skills.as_ref(),
+                self.loaded.keys.as_ref().zip(query.as_ref()),
                 &r,
                 self.slot,
                 self.opts.top_k,

@@ -189,6 +189,11 @@ fn method_note(method: &str) -> Option<&'static str> {
         ),
         "packnet" => Some("given the task id at evaluation (task i runs with the weights of tasks ≤ i)"),
         "iscil" => Some("not given the task id: each step's skill is the nearest K-means prototype's"),
+        "l2m" => Some(
+            "not given the task id: each step's modulator (of a pool of 30, rank 8, in vision and temporal) \
+             is the one whose key is most similar to the state-history query; the activation figure is \
+             the share of a task's windows retrieving each modulator",
+        ),
         _ => None,
     }
 }
