@@ -11,3 +11,4 @@ pub mod lerobot;
 pub mod libero;
 pub mod metrics;
 pub mod report;
+pub mod results;

@@ -120,6 +120,23 @@ pub fn lifelong(data: &SuccessData) -> Result<Metrics, MetricsError> {
     Ok(Metrics { fwt: Some(fwt / k_f), nbt: Some(nbt / k_f), auc: Some(auc / k_f), final_sr })
 }
 
+/// A lifelong run without closed-loop selection curves (selected by held-out NLL or
+/// the last epoch): NBT and Final SR from the matrix; FWT and AUC, which need S_{K,K,e},
+/// are `None`.
+pub fn lifelong_without_curves(matrix: &[Vec<f64>]) -> Result<Metrics, MetricsError> {
+    validate_matrix(matrix)?;
+    let kappa = matrix.len();
+    let mut nbt = 0.0;
+    for k in 0..kappa {
+        let later: Vec<f64> = matrix[k + 1..].iter().map(|row| row[k]).collect();
+        if !later.is_empty() {
+            nbt += later.iter().map(|s_lk| matrix[k][k] - s_lk).sum::<f64>() / later.len() as f64;
+        }
+    }
+    let final_sr = matrix[kappa - 1].iter().sum::<f64>() / kappa as f64;
+    Ok(Metrics { fwt: None, nbt: Some(nbt / kappa as f64), auc: None, final_sr })
+}
+
 /// Multitask training: one evaluation of every task after training on all at once;
 /// only Final SR (the mean of `row`) is defined.
 pub fn multitask(row: &[f64]) -> Result<Metrics, MetricsError> {
@@ -133,20 +150,10 @@ pub fn multitask(row: &[f64]) -> Result<Metrics, MetricsError> {
 }
 
 fn validate(data: &SuccessData) -> Result<(), MetricsError> {
+    validate_matrix(&data.matrix)?;
     let kappa = data.matrix.len();
-    if kappa == 0 {
-        return Err(MetricsError::NoTasks);
-    }
     if data.curves.len() != kappa {
         return Err(MetricsError::CurveCount { curves: data.curves.len(), tasks: kappa });
-    }
-    for (row, entries) in data.matrix.iter().enumerate() {
-        if entries.len() != row + 1 {
-            return Err(MetricsError::RaggedRow { row, expected: row + 1, found: entries.len() });
-        }
-        for (task, &value) in entries.iter().enumerate() {
-            check_rate(Entry::Matrix { row, task }, value)?;
-        }
     }
     for (task, curve) in data.curves.iter().enumerate() {
         if curve.is_empty() {
@@ -154,6 +161,22 @@ fn validate(data: &SuccessData) -> Result<(), MetricsError> {
         }
         for (epoch, &value) in curve.iter().enumerate() {
             check_rate(Entry::Curve { task, epoch }, value)?;
+        }
+    }
+    Ok(())
+}
+
+/// At least one row, row l with l + 1 success rates.
+fn validate_matrix(matrix: &[Vec<f64>]) -> Result<(), MetricsError> {
+    if matrix.is_empty() {
+        return Err(MetricsError::NoTasks);
+    }
+    for (row, entries) in matrix.iter().enumerate() {
+        if entries.len() != row + 1 {
+            return Err(MetricsError::RaggedRow { row, expected: row + 1, found: entries.len() });
+        }
+        for (task, &value) in entries.iter().enumerate() {
+            check_rate(Entry::Matrix { row, task }, value)?;
         }
     }
     Ok(())
@@ -281,6 +304,20 @@ mod tests {
         assert!(close(m.nbt.unwrap(), 0.05));
         assert!(close(m.final_sr, 0.7));
         assert!(close(m.fwt.unwrap(), 0.49));
+    }
+
+    #[test]
+    fn without_curves_nbt_and_final_sr_come_from_the_matrix() {
+        // matrix of three_tasks_with_positive_backward_transfer: NBT −0.05/3, Final SR 0.8
+        let matrix = vec![vec![0.7], vec![0.5, 0.6], vec![0.8, 0.7, 0.9]];
+        let m = lifelong_without_curves(&matrix).unwrap();
+        assert_eq!((m.fwt, m.auc), (None, None));
+        assert!(close(m.nbt.unwrap(), -0.05 / 3.0), "{m:?}");
+        assert!(close(m.final_sr, 0.8), "{m:?}");
+        assert_eq!(
+            lifelong_without_curves(&[vec![0.7], vec![0.5]]),
+            Err(MetricsError::RaggedRow { row: 1, expected: 2, found: 1 })
+        );
     }
 
     #[test]

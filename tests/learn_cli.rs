@@ -100,13 +100,18 @@ fn setup() -> &'static Setup {
 }
 
 fn lifelong(method: &str, out: &Path, extra: &[&str]) -> std::process::Output {
+    lifelong_on(&setup().manifest, method, out, extra)
+}
+
+/// `lifelong` on the tasks of `manifest`.
+fn lifelong_on(manifest: &Path, method: &str, out: &Path, extra: &[&str]) -> std::process::Output {
     let st = setup();
     let mut args = vec![
         "lifelong",
         "--method",
         method,
         "--manifest",
-        s(&st.manifest),
+        s(manifest),
         "--pretrained",
         s(&st.pretrained),
         "--epochs",
@@ -1084,4 +1089,195 @@ fn l2m_trains_its_pool_and_keys_and_retrieves_without_the_task_id() {
     assert!(c1 > c0, "the pull did not move the keys towards task 1's queries: cos {c0} -> {c1}");
     // --resume ends where the uninterrupted run ended, the keys included
     assert_resume_matches(&st.root, "l2m", &[], &run, &ck[2], &|k| format!("task-{k:02}/policy.json"));
+}
+
+/// A manifest of the setup's tasks with suite ids `ids`, in that order (the learning order).
+fn manifest_of(ids: &[usize]) -> PathBuf {
+    let st = setup();
+    let mut m = read_json(&st.manifest);
+    let tasks = m["tasks"].as_array().expect("tasks").clone();
+    m["tasks"] = ids.iter().map(|&id| tasks[id].clone()).collect();
+    let name: Vec<String> = ids.iter().map(usize::to_string).collect();
+    let path = st.root.join(format!("suite-{}.json", name.join("-")));
+    std::fs::write(&path, serde_json::to_string_pretty(&m).expect("json")).expect("write manifest");
+    path
+}
+
+/// results.json → report: the run loads (every check of the reader passes) and its
+/// report is written; returns the loaded run and the report's Markdown.
+fn report_of(run: &Path) -> (dmpel::report::Run, String) {
+    let loaded = dmpel::report::load_run(run).unwrap_or_else(|e| panic!("{e}"));
+    let out = run.with_extension("report");
+    let o = learn(&["report", "--runs", s(run), "-o", s(&out)]);
+    ok(&o, "report");
+    (loaded, std::fs::read_to_string(out.join("report.md")).expect("report.md"))
+}
+
+/// The per-task table of a run section: (K, suite task id, task name) per row.
+fn task_rows(md: &str) -> Vec<(String, String, String)> {
+    md.lines()
+        .skip_while(|l| !l.starts_with("| K | task id |"))
+        .skip(2)
+        .take_while(|l| l.starts_with('|'))
+        .map(|l| {
+            let c: Vec<&str> = l.trim_matches('|').split('|').map(str::trim).collect();
+            (c[0].to_string(), c[1].to_string(), c[2].to_string())
+        })
+        .collect()
+}
+
+/// Each task's `state.json` of a run.
+fn states(run: &Path, n: usize) -> Vec<serde_json::Value> {
+    (0..n).map(|k| read_json(&run.join(format!("task-{k:02}")).join("state.json"))).collect()
+}
+
+/// Selection by held-out NLL, tasks in the order 2, 0: `results.json` records the suite
+/// ids and positions apart, the NLL curves of `state.json`, and the report reads it.
+#[test]
+fn heldout_nll_run_in_another_order_reaches_the_report() {
+    let st = setup();
+    let run = st.root.join("run-order-2-0");
+    let o = lifelong_on(&manifest_of(&[2, 0]), "dmpel", &run, &["--eval-every", "1", "--selection", "heldout-nll"]);
+    ok(&o, "lifelong dmpel on tasks 2, 0");
+    let (loaded, md) = report_of(&run);
+    let r = &loaded.results;
+    assert_eq!(r.task_ids, [2, 0]);
+    assert_eq!(r.tasks, ["task_2", "task_0"]);
+    assert_eq!((loaded.finished, loaded.is_partial()), (2, false));
+    let sel = &r.selection;
+    assert_eq!(sel.source, dmpel::report::SelectionSource::HeldoutNll);
+    assert_eq!(sel.epochs, [1, 2]);
+    assert!(sel.success.is_none() && sel.episodes.is_none());
+    let nll = sel.nll.as_ref().expect("selection.nll");
+    for (k, state) in states(&run, 2).iter().enumerate() {
+        let scores: Vec<f64> = serde_json::from_value(state["scores"].clone()).expect("scores");
+        assert_eq!(nll[k], scores, "task {k}: the NLL curve is the task's held-out scores");
+        let chosen = state["chosen_epoch"].as_u64().expect("chosen") as u32;
+        assert_eq!(sel.epochs[sel.chosen[k]], chosen, "task {k}");
+    }
+    // no evaluator: no success numbers anywhere
+    assert!(r.matrix.is_empty() && r.report_episodes.is_none() && loaded.metrics.is_none());
+    assert_eq!(r.experts.as_ref().expect("experts").len(), 2);
+    let wall: Vec<&str> = r.wall_s.0.iter().map(|(n, _)| n.as_str()).collect();
+    assert_eq!(wall, ["task-00", "task-01"]);
+    // K is the position, the task id the suite's
+    assert_eq!(task_rows(&md), [("0".into(), "2".into(), "task_2".into()), ("1".into(), "0".into(), "task_0".into())]);
+    assert!(md.contains("(`heldout-nll`), no simulator episodes, epochs 1, 2"), "{md}");
+}
+
+/// Selection by the last epoch, a subset of the suite starting at task 1: `selection`
+/// holds the last epoch only and no curves; a partial run lists every task.
+#[test]
+fn last_epoch_run_on_tasks_from_one_reaches_the_report() {
+    let st = setup();
+    let run = st.root.join("run-last-1-2");
+    let manifest = manifest_of(&[1, 2]);
+    ok(&lifelong_on(&manifest, "seqft-lora", &run, &["--selection", "last", "--stop-after", "1"]), "first task");
+    let (partial, _) = report_of(&run);
+    assert_eq!((partial.finished, partial.is_partial()), (1, true));
+    assert_eq!(partial.results.task_ids, [1, 2]);
+    ok(&lifelong_on(&manifest, "seqft-lora", &run, &["--selection", "last", "--resume"]), "resume");
+    let (loaded, md) = report_of(&run);
+    let r = &loaded.results;
+    assert_eq!(r.task_ids, [1, 2]);
+    assert_eq!((loaded.finished, loaded.is_partial()), (2, false));
+    let sel = &r.selection;
+    assert_eq!(sel.source, dmpel::report::SelectionSource::Last);
+    assert_eq!((sel.epochs.as_slice(), sel.chosen.as_slice()), (&[2][..], &[0, 0][..]));
+    assert!(sel.success.is_none() && sel.nll.is_none() && sel.episodes.is_none());
+    for state in states(&run, 2) {
+        assert_eq!(state["chosen_epoch"], 2);
+    }
+    assert!(loaded.metrics.is_none());
+    assert_eq!(task_rows(&md), [("0".into(), "1".into(), "task_1".into()), ("1".into(), "2".into(), "task_2".into())]);
+    assert!(md.contains("none: the last epoch is kept (`last`)"), "{md}");
+}
+
+/// A stand-in for `tools/dmpel-sim eval` (no simulator): writes the evaluation contract's
+/// report with success (id + 1)/10 per task on the report split, and on the selection
+/// split 0.75 at epoch 1 and 0.25 later; with `--record-coefficients`, a two-step episode
+/// of the first task asked.
+const FAKE_EVAL: &str = r#"#!/bin/sh
+set -e
+while [ $# -gt 0 ]; do
+  case "$1" in
+    --policy) policy=$2; shift 2 ;;
+    --tasks) tasks=$2; shift 2 ;;
+    --slots) slots=$2; shift 2 ;;
+    --split) split=$2; shift 2 ;;
+    --episodes) episodes=$2; shift 2 ;;
+    --out) out=$2; shift 2 ;;
+    --record-coefficients) record=1; shift ;;
+    *) shift ;;
+  esac
+done
+body=""
+i=1
+for id in $(echo "$tasks" | tr , ' '); do
+  slot=$(echo "$slots" | cut -d, -f$i)
+  if [ "$split" = report ]; then
+    rate="0.$((id + 1))"
+  else
+    case "$policy" in *epoch-01*) rate=0.75 ;; *) rate=0.25 ;; esac
+  fi
+  [ -n "$body" ] && body="$body, "
+  body="$body{\"task_id\": $id, \"slot\": $slot, \"name\": \"t$id\", \"success_rate\": $rate, \"episodes\": []}"
+  i=$((i + 1))
+done
+coeffs=""
+if [ -n "$record" ]; then
+  first=$(echo "$tasks" | cut -d, -f1)
+  coeffs=", \"coefficients\": {\"task_id\": $first, \"init_state\": 25, \"steps\": [[1, 0, 0, 0, 0, 0], [0.5, 0.5, 0, 0, 0, 0]]}"
+fi
+printf '{"format": "dmpel.eval", "policy": "%s", "suite": "libero_object", "split": "%s", "episodes_per_task": %s, "tasks": [%s]%s}\n' \
+  "$policy" "$split" "$episodes" "$body" "$coeffs" > "$out"
+"#;
+
+/// Closed-loop selection and report evaluation through the evaluator contract (a
+/// stand-in evaluator), tasks in the order 2, 0: the matrix is over positions, the
+/// recorded episode is placed at its position with its suite id, the metrics follow.
+#[test]
+fn closed_loop_run_in_another_order_reaches_the_report() {
+    use std::os::unix::fs::PermissionsExt;
+    let st = setup();
+    let sim = st.root.join("fake-eval-closed-loop");
+    std::fs::write(&sim, FAKE_EVAL).expect("write the evaluator");
+    std::fs::set_permissions(&sim, std::fs::Permissions::from_mode(0o755)).expect("chmod");
+    let run = st.root.join("run-closed-2-0");
+    let extra = [
+        "--eval-every",
+        "1",
+        "--selection",
+        "closed-loop",
+        "--sim",
+        s(&sim),
+        "--selection-episodes",
+        "2",
+        "--report-episodes",
+        "3",
+    ];
+    ok(&lifelong_on(&manifest_of(&[2, 0]), "dmpel", &run, &extra), "lifelong dmpel closed loop on tasks 2, 0");
+    let (loaded, md) = report_of(&run);
+    let r = &loaded.results;
+    assert_eq!(r.task_ids, [2, 0]);
+    let sel = &r.selection;
+    assert_eq!(sel.success.as_deref(), Some(&[vec![0.75, 0.25], vec![0.75, 0.25]][..]));
+    assert_eq!((sel.chosen.as_slice(), sel.episodes), (&[0, 0][..], Some(2)));
+    for state in states(&run, 2) {
+        assert_eq!(state["chosen_epoch"], 1, "the earliest best epoch is kept");
+    }
+    // rows over positions: after K = 0 suite task 2 (0.3); after K = 1 tasks 2, 0 (0.3, 0.1)
+    assert_eq!(r.matrix, [vec![0.3], vec![0.3, 0.1]]);
+    assert_eq!(r.report_episodes, Some(3));
+    let t = r.trajectory.as_ref().expect("trajectory");
+    assert_eq!((t.task, t.task_id, t.init_state), (0, Some(2), 25));
+    // FWT = (0.3 + 0.1)/2, NBT = (0.3 − 0.3)/2, AUC = ((0.3 + 0.3)/2 + 0.1)/2, Final SR = (0.3 + 0.1)/2
+    let m = loaded.metrics.expect("metrics");
+    for (got, want) in [(m.fwt, 0.2), (m.nbt, 0.0), (m.auc, 0.2), (Some(m.final_sr), 0.2)] {
+        assert!((got.expect("metric") - want).abs() < 1e-12, "{m:?}");
+    }
+    assert!(md.contains("task K = 0 (suite task 2: task_2), initial state 25"), "{md}");
+    // the selection log keeps the evaluator's whole report
+    let log = read_json(&run.join("task-01").join("eval-selection.json"));
+    assert_eq!(log[0]["result"]["policy"].as_str().map(|p| p.contains("epoch-01")), Some(true), "{log}");
 }

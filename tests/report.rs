@@ -113,7 +113,7 @@ fn three_runs(dir: &Path) -> Vec<PathBuf> {
 
 /// The comparison table's rows: run number → cells.
 fn table(md: &str) -> BTreeMap<String, Vec<String>> {
-    let start = md.find("## libero_object: comparison").expect("comparison section");
+    let start = md.find("## libero_object: ").expect("comparison (or summary) section");
     md[start..]
         .lines()
         .skip_while(|l| !l.starts_with("| run |"))
@@ -173,7 +173,7 @@ fn table_numbers_are_the_paper_metrics() {
 
     // The metrics the loader computes are the hand-worked ones, to full precision.
     let run = report::load_run(&runs[0]).unwrap();
-    let m = run.metrics;
+    let m = run.metrics.unwrap();
     for (got, want) in [m.fwt.unwrap(), m.nbt.unwrap(), m.auc.unwrap(), m.final_sr].into_iter().zip(DMPEL) {
         assert!((got - want).abs() < 1e-12, "{got} vs {want}");
     }
@@ -275,10 +275,46 @@ fn bad_results_name_the_file_and_the_field() {
     let tmp = tempfile::tempdir().unwrap();
     let dir = tmp.path();
 
+    // without closed-loop evaluation there is neither `matrix` nor `report_episodes`
     let mut v = dmpel_json();
     v.as_object_mut().unwrap().remove("matrix");
-    let msg = expect_field_error(dir, "no-matrix", &v, "matrix");
-    assert!(msg.contains("missing field `matrix`"), "{msg}");
+    let msg = expect_field_error(dir, "no-matrix", &v, "report_episodes");
+    assert!(msg.contains("given, but there is no `matrix`"), "{msg}");
+    let mut v = dmpel_json();
+    v.as_object_mut().unwrap().remove("report_episodes");
+    let msg = expect_field_error(dir, "no-report-episodes", &v, "report_episodes");
+    assert!(msg.contains("missing, but `matrix` is given"), "{msg}");
+
+    // each selection source has its own curves and only those
+    let mut v = dmpel_json();
+    v["selection"].as_object_mut().unwrap().remove("episodes");
+    let msg = expect_field_error(dir, "no-episodes", &v, "selection.episodes");
+    assert!(msg.contains("missing, but selection.source is \"closed-loop\""), "{msg}");
+    let mut v = dmpel_json();
+    v["selection"]["source"] = json!("heldout-nll");
+    let msg = expect_field_error(dir, "nll-with-success", &v, "selection.success");
+    assert!(msg.contains("given, but selection.source is \"heldout-nll\""), "{msg}");
+    let mut v = dmpel_json();
+    v["selection"]["source"] = json!("last");
+    v["selection"].as_object_mut().unwrap().remove("success");
+    v["selection"].as_object_mut().unwrap().remove("episodes");
+    let msg = expect_field_error(dir, "last-chosen", &v, "selection.chosen[0]");
+    assert!(msg.contains("2 but the last epoch is index 4"), "{msg}");
+    let mut v = dmpel_json();
+    v["selection"]["source"] = json!("heldout-nll");
+    v["selection"]["nll"] = v["selection"]["success"].take();
+    v["selection"].as_object_mut().unwrap().remove("success");
+    v["selection"].as_object_mut().unwrap().remove("episodes");
+    // NLL: the earliest LOWEST is chosen (task 0: index 0)
+    let msg = expect_field_error(dir, "nll-chosen", &v, "selection.chosen[0]");
+    assert!(msg.contains("2 but the earliest lowest of selection.nll[0] is index 0"), "{msg}");
+
+    // the trajectory's task is a position; its suite id must be that position's
+    let mut v = dmpel_json();
+    v["task_ids"] = json!([4, 7, 9]);
+    v["trajectory"]["task_id"] = json!(7);
+    let msg = expect_field_error(dir, "trajectory-id", &v, "trajectory.task_id");
+    assert!(msg.contains("7 but the task at position 2 has id 9"), "{msg}");
 
     let mut v = dmpel_json();
     v["matrix"] = json!([[0.7], [0.5], [0.8, 0.7, 0.9]]);
@@ -372,11 +408,11 @@ fn existing_output_is_replaced_atomically() {
 #[test]
 fn partial_runs_and_heldout_selection_are_labelled() {
     let tmp = tempfile::tempdir().unwrap();
-    // A run after two of three tasks: per-task arrays have two entries.
+    // A run after two of three tasks: per-task arrays have two entries. Selected by
+    // held-out NLL: the earliest lowest, e* = 1, 4; no success curves, no episodes.
     let mut v = er_json();
-    v["selection"]["success"] = json!([[0.6, 0.8, 0.4, 0.8, 0.2], [0.1, 0.2, 0.3, 0.4, 0.5]]);
-    v["selection"]["chosen"] = json!([1, 4]);
-    v["selection"]["source"] = json!("heldout-nll");
+    v["selection"] = json!({"source": "heldout-nll", "epochs": [2, 4, 6, 8, 10],
+        "nll": [[2.0, 1.5, 1.7, 1.5, 1.9], [1.0, 0.9, 0.8, 0.7, -0.6]], "chosen": [1, 4]});
     v["matrix"] = json!([[0.9], [0.3, 0.8]]);
     v["params"]["trainable"] = json!([10, 10]);
     v["er_bytes"] = json!([1, 2]);
@@ -387,10 +423,49 @@ fn partial_runs_and_heldout_selection_are_labelled() {
     let md = std::fs::read_to_string(out.join("report.md")).unwrap();
     let rows = table(&md);
     assert_eq!(rows["2"][2], "2 of 3 (partial)");
-    // κ = 2 over the finished tasks: FWT = (0.84 + 0.36)/2 = 0.6, NBT = (0.9 − 0.3)/2 = 0.3,
-    // AUC = (1/2·(0.84 + 0.3) + 0.36)/2 = 0.465, Final SR = (0.3 + 0.8)/2 = 0.55.
-    assert_eq!(&rows["2"][3..7], ["0.600 †", "0.300", "0.465 †", "0.550"]);
-    assert!(md.contains("exp(−NLL) on held-out demonstrations"), "{md}");
+    // κ = 2 over the finished tasks: NBT = (0.9 − 0.3)/2 = 0.3, Final SR = (0.3 + 0.8)/2 = 0.55;
+    // FWT and AUC need closed-loop selection curves.
+    assert_eq!(&rows["2"][3..7], ["— †", "0.300", "— †", "0.550"]);
+    assert_eq!(rows["2"][7], "10 (—)");
+    assert!(md.contains("† selection by held-out NLL or the last epoch"), "{md}");
+    assert!(md.contains("NLL on held-out demonstrations (a proxy, not a success rate) (`heldout-nll`)"), "{md}");
+    // the NLL at e* per task: 1.5 and −0.6
+    assert!(md.contains("| 0 | 0 | pick up the alphabet soup | 4 | 1.500 | 0.900 | 0.300 | 10 |"), "{md}");
+    assert!(md.contains("| 1 | 1 | pick up the cream cheese | 10 | -0.600 | 0.800 | 0.800 | 10 |"), "{md}");
+    assert!(!out.join("plots/run-02-er/curves.svg").exists(), "no success curves to draw");
+    assert!(out.join("plots/run-02-er/matrix.svg").exists());
+}
+
+#[test]
+fn a_run_without_closed_loop_evaluation_is_reported_without_metrics() {
+    let tmp = tempfile::tempdir().unwrap();
+    // selection by the last epoch, no evaluator: no matrix, no report episodes
+    let mut v = er_json();
+    v["selection"] = json!({"source": "last", "epochs": [10], "chosen": [0, 0, 0]});
+    let obj = v.as_object_mut().unwrap();
+    obj.remove("matrix");
+    obj.remove("report_episodes");
+    let run = write_run(tmp.path(), "last", &v);
+    let loaded = report::load_run(&run).unwrap();
+    assert!(loaded.metrics.is_none());
+    assert_eq!((loaded.finished, loaded.is_partial()), (3, false));
+    let out = tmp.path().join("out");
+    report::write_report(&[run], None, &out).unwrap();
+    let md = std::fs::read_to_string(out.join("report.md")).unwrap();
+    let rows = table(&md);
+    assert_eq!(&rows["1"][3..8], ["—", "—", "—", "—", "— (—)"], "{md}");
+    assert!(md.contains("none: the last epoch is kept (`last`)"), "{md}");
+    assert!(md.contains("- report set: not evaluated"), "{md}");
+    assert!(md.contains("Runs without a closed-loop evaluator"), "{md}");
+    assert!(!out.join("plots/run-01-er/matrix.svg").exists());
+    assert!(out.join("plots/run-01-er/wall.svg").exists());
+    // the finished tasks come from the per-task arrays: two of three is a partial run
+    let mut v2 = v.clone();
+    v2["params"]["trainable"] = json!([10, 10]);
+    v2["selection"]["chosen"] = json!([0, 0]);
+    v2["er_bytes"] = json!([1, 2]);
+    let partial = report::load_run(&write_run(tmp.path(), "last-partial", &v2)).unwrap();
+    assert_eq!((partial.finished, partial.is_partial()), (2, true));
 }
 
 #[test]

@@ -21,7 +21,6 @@
 //! random draw of task K comes from generators seeded by (seed, K), so a resumed run
 //! ends where an uninterrupted one does.
 
-use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 use std::process::Command;
 use std::time::Instant;
@@ -48,6 +47,7 @@ use super::tail;
 use super::train::{ElementMask, GradStats, OptimConfig, Trainer};
 use crate::embed::cache::check_cache;
 use crate::embed::{locate, Encoder, StoreDType};
+use crate::results::{self, EvalReport, Params, Results, Seconds, SelectionSource};
 
 /// The lifelong methods. A closed enum: a new method is a compile error wherever it must be handled.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
@@ -116,11 +116,12 @@ pub enum Selection {
 }
 
 impl Selection {
-    fn name(self) -> &'static str {
+    /// What `results.json` calls it.
+    fn source(self) -> SelectionSource {
         match self {
-            Selection::ClosedLoop => "closed-loop",
-            Selection::HeldoutNll => "heldout-nll",
-            Selection::Last => "last",
+            Selection::ClosedLoop => SelectionSource::ClosedLoop,
+            Selection::HeldoutNll => SelectionSource::HeldoutNll,
+            Selection::Last => SelectionSource::Last,
         }
     }
 }
@@ -485,18 +486,17 @@ fn closed_loop(
         bail!("the evaluator {} failed ({status}) on {}", eval.program.display(), ckpt.display());
     }
     let text = std::fs::read_to_string(&out).with_context(|| format!("{}: cannot read", out.display()))?;
+    let report = results::parse_eval(&out, &text, &eval_tasks(tasks)?, split)?;
+    // the whole report (fields the learner does not use too) for `eval-selection.json`
     let v: serde_json::Value = serde_json::from_str(&text).with_context(|| format!("{}: not JSON", out.display()))?;
-    let rates = v["tasks"]
-        .as_array()
-        .with_context(|| format!("{}: no `tasks` list", out.display()))?
-        .iter()
-        .map(|t| t["success_rate"].as_f64().with_context(|| format!("{}: a task lacks `success_rate`", out.display())))
-        .collect::<anyhow::Result<Vec<_>>>()?;
-    if rates.len() != tasks.len() {
-        bail!("{}: {} tasks evaluated, {} asked", out.display(), rates.len(), tasks.len());
-    }
+    let rates = report.rates();
     log(format!("  eval {split} on tasks {:?}: {:?} ({:.0}s)", ids, rates, t0.elapsed().as_secs_f64()));
     Ok((rates, v))
+}
+
+/// (suite task id, slot) pairs as the evaluator's report records them.
+fn eval_tasks(tasks: &[(usize, usize)]) -> anyhow::Result<Vec<(u32, usize)>> {
+    tasks.iter().map(|&(id, slot)| Ok((u32::try_from(id).context("task id")?, slot))).collect()
 }
 
 /// The run's encoders and the checked caches of every task.
@@ -1367,86 +1367,293 @@ fn multitask(ctx: &Ctx, all: &[TaskData], mut st: Loaded, meta: &mut PolicyMeta)
 /// Gathers every finished task's records into `results.json` (pipelines/RUNS.md).
 fn write_results(ctx: &Ctx, all: &[TaskData], manifest: &Manifest) -> anyhow::Result<PathBuf> {
     let cfg = ctx.cfg;
+    let ids: Vec<(u32, usize)> =
+        eval_tasks(&all.iter().enumerate().map(|(k, t)| (t.spec.task_id, k)).collect::<Vec<_>>())?;
     let mut states: Vec<TaskState> = Vec::new();
-    let mut reports: Vec<Option<serde_json::Value>> = Vec::new();
+    let mut reports: Vec<EvalReport> = Vec::new();
     for k in 0..all.len() {
         let dir = task_dir(ctx.run, k);
-        let Ok(text) = std::fs::read_to_string(dir.join("state.json")) else { continue };
-        states.push(serde_json::from_str(&text)?);
-        reports.push(
-            std::fs::read_to_string(dir.join("eval-report.json")).ok().and_then(|t| serde_json::from_str(&t).ok()),
-        );
-    }
-    let rate = |v: &serde_json::Value| -> Vec<f64> {
-        v["tasks"].as_array().map(|a| a.iter().filter_map(|t| t["success_rate"].as_f64()).collect()).unwrap_or_default()
-    };
-    let matrix: Vec<Vec<f64>> = reports.iter().flatten().map(rate).collect();
-    let n_done = states.len();
-    let names: Vec<&str> = manifest.tasks.iter().map(|t| t.name.as_str()).collect();
-    let ids: Vec<usize> = manifest.tasks.iter().map(|t| t.task_id).collect();
-    let mut res = serde_json::json!({
-        "format": "dmpel.results",
-        "method": cfg.method.name(),
-        "suite": manifest.suite,
-        "tasks": if cfg.method == Method::Multitask { names.clone() } else { names[..n_done].to_vec() },
-        "task_ids": if cfg.method == Method::Multitask { ids.clone() } else { ids[..n_done].to_vec() },
-        "params": {"trainable": states.iter().map(|s| s.trainable).collect::<Vec<_>>(),
-                   "total": states.last().map(|s| s.total).unwrap_or(0)},
-        "wall_s": states.iter().map(|s| (format!("task-{:02}", s.slot), s.wall_s)).collect::<HashMap<_, _>>(),
-        "losses": states.iter().map(|s| s.losses.clone()).collect::<Vec<_>>(),
-        "grad_norm": states.iter().map(|s| s.grad_norms.clone()).collect::<Vec<_>>(),
-    });
-    {
-        let chosen: Vec<usize> =
-            states.iter().map(|s| s.evaluated_epochs.iter().position(|&e| e == s.chosen_epoch).unwrap_or(0)).collect();
-        let epochs = states.first().map(|s| s.evaluated_epochs.clone()).unwrap_or_default();
-        let mut sel = serde_json::json!({"source": cfg.selection.name(), "epochs": epochs, "chosen": chosen});
-        match cfg.selection {
-            Selection::ClosedLoop => {
-                sel["success"] = states.iter().map(|s| s.scores.clone()).collect::<Vec<_>>().into();
-                sel["episodes"] = cfg.eval.as_ref().map(|e| e.selection_episodes).unwrap_or(0).into();
-            }
-            Selection::HeldoutNll => sel["nll"] = states.iter().map(|s| s.scores.clone()).collect::<Vec<_>>().into(),
-            Selection::Last => {}
+        let state = dir.join("state.json");
+        if !state.exists() {
+            continue;
         }
-        res["selection"] = sel;
-    }
-    if !matrix.is_empty() && (cfg.method == Method::Multitask || matrix.len() == n_done) {
-        res["matrix"] = matrix.into();
-        res["report_episodes"] = cfg.eval.as_ref().map(|e| e.report_episodes).unwrap_or(0).into();
-    }
-    if cfg.method.uses_experts() {
-        res["submodules"] = SUBMODULES.to_vec().into();
-        res["experts"] = states
-            .iter()
-            .map(|s| {
-                if s.experts_per_group.is_empty() {
-                    vec![s.experts; SUBMODULES.len()]
-                } else {
-                    s.experts_per_group.clone()
-                }
-            })
-            .collect::<Vec<_>>()
-            .into();
-    }
-    if matches!(cfg.method, Method::Packnet | Method::Iscil | Method::TailPaper | Method::L2m) {
-        res["storage_bytes"] = states.iter().map(|s| s.storage_bytes).collect::<Vec<_>>().into();
-    }
-    if matches!(cfg.method, Method::Dmpel | Method::L2m) {
-        res["activation"] = states.iter().map(|s| s.activation.clone()).collect::<Vec<_>>().into();
-    }
-    if cfg.method == Method::Dmpel {
-        res["replay_bytes"] = states.iter().map(|s| s.replay_bytes).collect::<Vec<_>>().into();
-        res["er_bytes"] = states.iter().map(|s| s.er_bytes).collect::<Vec<_>>().into();
-        res["replay_loss"] = states.iter().map(|s| s.replay_loss.clone()).collect::<Vec<_>>().into();
-        if let Some(Some(v)) = reports.last() {
-            if let Some(c) = v.get("coefficients").filter(|c| !c.is_null()) {
-                res["trajectory"] = serde_json::json!({
-                    "task": c["task_id"], "init_state": c["init_state"], "coefficients": c["steps"]});
-            }
+        states.push(results::read_json(&state)?);
+        if cfg.eval.is_some() {
+            // the report evaluation after the task at position k: tasks 0..=k (multitask: all)
+            let seen = if cfg.method == Method::Multitask { &ids[..] } else { &ids[..=k] };
+            reports.push(results::read_eval(&dir.join("eval-report.json"), seen, "report")?);
         }
     }
+    let res = build_results(cfg, manifest, &states, &reports)?;
     let path = ctx.run.join("results.json");
     write_atomic(&path, &serde_json::to_string_pretty(&res)?)?;
     Ok(path)
+}
+
+/// `results.json` from the finished tasks' states (in learning order) and, with a
+/// closed-loop evaluator, their report evaluations (one per state).
+fn build_results(
+    cfg: &LifelongConfig,
+    manifest: &Manifest,
+    states: &[TaskState],
+    reports: &[EvalReport],
+) -> anyhow::Result<Results> {
+    let u32s = |v: &[usize]| v.iter().map(|&n| u32::try_from(n)).collect::<Result<Vec<u32>, _>>();
+    let u64s = |f: fn(&TaskState) -> usize| states.iter().map(|s| f(s) as u64).collect::<Vec<_>>();
+    let per_task = |f: fn(&TaskState) -> Vec<f64>| states.iter().map(f).collect::<Vec<_>>();
+    let source = cfg.selection.source();
+    let chosen: Vec<usize> = match source {
+        SelectionSource::Last => vec![0; states.len()],
+        _ => states
+            .iter()
+            .map(|s| {
+                s.evaluated_epochs
+                    .iter()
+                    .position(|&e| e == s.chosen_epoch)
+                    .with_context(|| format!("task {}: chosen epoch {} was not evaluated", s.slot, s.chosen_epoch))
+            })
+            .collect::<anyhow::Result<_>>()?,
+    };
+    let epochs = match (source, states.first()) {
+        (_, None) => Vec::new(),
+        (SelectionSource::Last, Some(s)) => vec![u32::try_from(s.chosen_epoch)?],
+        (_, Some(s)) => u32s(&s.evaluated_epochs)?,
+    };
+    let closed = source == SelectionSource::ClosedLoop;
+    let selection = results::Selection {
+        source,
+        epochs,
+        success: closed.then(|| per_task(|s| s.scores.clone())),
+        nll: (source == SelectionSource::HeldoutNll).then(|| per_task(|s| s.scores.clone())),
+        chosen,
+        episodes: if closed {
+            let eval = cfg.eval.as_ref().context("--selection closed-loop needs the evaluator")?;
+            Some(u32::try_from(eval.selection_episodes)?)
+        } else {
+            None
+        },
+    };
+    let matrix: Vec<Vec<f64>> = reports.iter().map(EvalReport::rates).collect();
+    let report_episodes = match (&cfg.eval, matrix.is_empty()) {
+        (Some(eval), false) => Some(u32::try_from(eval.report_episodes)?),
+        _ => None,
+    };
+    let experts = cfg.method.uses_experts().then(|| {
+        states
+            .iter()
+            .map(|s| {
+                let sizes = if s.experts_per_group.is_empty() {
+                    vec![s.experts; SUBMODULES.len()]
+                } else {
+                    s.experts_per_group.clone()
+                };
+                sizes.iter().map(|&n| n as u32).collect()
+            })
+            .collect()
+    });
+    let dmpel = cfg.method == Method::Dmpel;
+    Ok(Results {
+        format: results::FORMAT.into(),
+        method: cfg.method.name().into(),
+        suite: manifest.suite.clone(),
+        tasks: manifest.tasks.iter().map(|t| t.name.clone()).collect(),
+        task_ids: u32s(&manifest.tasks.iter().map(|t| t.task_id).collect::<Vec<_>>())?,
+        selection,
+        matrix,
+        report_episodes,
+        params: Params { trainable: u64s(|s| s.trainable), total: states.last().map_or(0, |s| s.total as u64) },
+        submodules: cfg.method.uses_experts().then(|| SUBMODULES.iter().map(|s| s.to_string()).collect()),
+        experts,
+        replay_bytes: dmpel.then(|| u64s(|s| s.replay_bytes)),
+        er_bytes: dmpel.then(|| u64s(|s| s.er_bytes)),
+        storage_bytes: matches!(cfg.method, Method::Packnet | Method::Iscil | Method::TailPaper | Method::L2m)
+            .then(|| u64s(|s| s.storage_bytes)),
+        activation: matches!(cfg.method, Method::Dmpel | Method::L2m)
+            .then(|| states.iter().map(|s| s.activation.clone()).collect()),
+        // the report evaluation after the last finished task records the episode
+        trajectory: if dmpel { reports.last().and_then(EvalReport::trajectory) } else { None },
+        losses: Some(per_task(|s| s.losses.clone())),
+        grad_norm: Some(states.iter().map(|s| s.grad_norms.clone()).collect()),
+        replay_loss: dmpel.then(|| per_task(|s| s.replay_loss.clone())),
+        wall_s: Seconds(states.iter().map(|s| (format!("task-{:02}", s.slot), s.wall_s)).collect()),
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::learn::data::{TaskSpec, MANIFEST_FORMAT};
+    use crate::results::{EvalCoefficients, EvalTask, EVAL_FORMAT};
+
+    /// Suite tasks 2 then 0: positions and suite ids differ.
+    fn manifest() -> Manifest {
+        let task = |task_id: usize, name: &str| TaskSpec {
+            task_id,
+            name: name.into(),
+            prepared: PathBuf::from(format!("{name}.mcap")),
+            cache: None,
+        };
+        Manifest {
+            format: MANIFEST_FORMAT.into(),
+            suite: "libero_object".into(),
+            tasks: vec![task(2, "task two"), task(0, "task zero")],
+        }
+    }
+
+    fn state(slot: usize, scores: [f64; 2], chosen_epoch: usize) -> TaskState {
+        let d = slot + 1;
+        TaskState {
+            slot,
+            epochs: 2,
+            losses: vec![1.0, 0.5],
+            evaluated_epochs: vec![1, 2],
+            scores: scores.to_vec(),
+            chosen_epoch,
+            trainable: 100 + slot,
+            total: 1000,
+            experts: d,
+            experts_per_group: vec![d; SUBMODULES.len()],
+            replay_bytes: 64 * d,
+            er_bytes: 1000 * d,
+            replay_loss: vec![0.1],
+            activation: vec![vec![0.5; d]; SUBMODULES.len()],
+            wall_s: 10.0 + slot as f64,
+            ..Default::default()
+        }
+    }
+
+    /// The evaluator's report after the task at position `k`: tasks 0..=k of the order
+    /// with their slots; the episode recorded is the first task's (as `tools/dmpel-sim` does).
+    fn report(k: usize, rates: &[f64]) -> EvalReport {
+        let ids = [2, 0];
+        EvalReport {
+            format: EVAL_FORMAT.into(),
+            suite: "libero_object".into(),
+            split: "report".into(),
+            episodes_per_task: 4,
+            tasks: (0..=k)
+                .map(|j| EvalTask { task_id: ids[j], slot: j, success_rate: rates[j], episodes: Vec::new() })
+                .collect(),
+            coefficients: Some(EvalCoefficients {
+                task_id: ids[0],
+                init_state: 25,
+                steps: vec![vec![0.5; SUBMODULES.len() * (k + 1)]; 3],
+            }),
+        }
+    }
+
+    fn closed_loop_config() -> LifelongConfig {
+        let mut cfg = LifelongConfig::new(Method::Dmpel);
+        cfg.selection = Selection::ClosedLoop;
+        cfg.eval = Some(EvalConfig {
+            program: PathBuf::from("tools/dmpel-sim"),
+            suite: "libero_object".into(),
+            workers: 1,
+            selection_episodes: 3,
+            report_episodes: 4,
+            max_steps: None,
+            action: None,
+            render_meshes: None,
+        });
+        cfg
+    }
+
+    #[test]
+    fn closed_loop_results_round_trip_through_the_report_loader() {
+        let cfg = closed_loop_config();
+        let states = [state(0, [0.2, 0.6], 2), state(1, [0.4, 0.4], 1)];
+        let reports = [report(0, &[0.5]), report(1, &[0.25, 0.75])];
+        let res = build_results(&cfg, &manifest(), &states, &reports).unwrap();
+        let dir = tempfile::tempdir().unwrap();
+        let text = serde_json::to_string_pretty(&res).unwrap();
+        std::fs::write(dir.path().join("results.json"), &text).unwrap();
+        let run = crate::report::load_run(dir.path()).unwrap();
+        assert_eq!(run.results, res, "what is read is what was written");
+        assert_eq!((run.finished, run.is_partial()), (2, false));
+
+        // the fields a closed-loop DMPEL run has always written, and their values
+        let v: serde_json::Value = serde_json::from_str(&text).unwrap();
+        let keys: Vec<&str> = v.as_object().unwrap().keys().map(String::as_str).collect();
+        let mut want = vec![
+            "activation",
+            "er_bytes",
+            "experts",
+            "format",
+            "grad_norm",
+            "losses",
+            "matrix",
+            "method",
+            "params",
+            "replay_bytes",
+            "replay_loss",
+            "report_episodes",
+            "selection",
+            "submodules",
+            "suite",
+            "task_ids",
+            "tasks",
+            "trajectory",
+            "wall_s",
+        ];
+        want.sort_unstable();
+        let mut keys = keys;
+        keys.sort_unstable();
+        assert_eq!(keys, want);
+        assert_eq!(
+            v["selection"],
+            serde_json::json!({"source": "closed-loop", "epochs": [1, 2], "success": [[0.2, 0.6], [0.4, 0.4]],
+                               "chosen": [1, 0], "episodes": 3})
+        );
+        assert_eq!(v["matrix"], serde_json::json!([[0.5], [0.25, 0.75]]));
+        assert_eq!(v["task_ids"], serde_json::json!([2, 0]));
+        assert_eq!(v["tasks"], serde_json::json!(["task two", "task zero"]));
+        assert_eq!(v["report_episodes"], 4);
+        assert_eq!(v["wall_s"], serde_json::json!({"task-00": 10.0, "task-01": 11.0}));
+        assert_eq!(v["experts"], serde_json::json!([vec![1; 6], vec![2; 6]]));
+
+        // the recorded episode is of suite task 2, the task at position 0
+        let t = run.results.trajectory.as_ref().unwrap();
+        assert_eq!((t.task, t.task_id, t.init_state), (0, Some(2), 25));
+        assert_eq!(t.coefficients.len(), 3);
+
+        // metrics over positions: e* = 1, 0; S(0,0) = 0.5, S(1,1) = 0.75, S(1,0) = 0.25
+        // FWT = ((0.2 + 0.5)/2 + (0.75 + 0.75)/2)/2 = 0.55, NBT = (0.5 − 0.25)/2 = 0.125,
+        // Final SR = (0.25 + 0.75)/2 = 0.5
+        let m = run.metrics.unwrap();
+        assert!((m.fwt.unwrap() - 0.55).abs() < 1e-12, "{m:?}");
+        assert!((m.nbt.unwrap() - 0.125).abs() < 1e-12, "{m:?}");
+        assert!((m.final_sr - 0.5).abs() < 1e-12, "{m:?}");
+    }
+
+    #[test]
+    fn a_partial_run_lists_every_task_and_loads_as_partial() {
+        let cfg = closed_loop_config();
+        let res = build_results(&cfg, &manifest(), &[state(0, [0.2, 0.6], 2)], &[report(0, &[0.5])]).unwrap();
+        assert_eq!(res.tasks.len(), 2);
+        let dir = tempfile::tempdir().unwrap();
+        std::fs::write(dir.path().join("results.json"), serde_json::to_string(&res).unwrap()).unwrap();
+        let run = crate::report::load_run(dir.path()).unwrap();
+        assert_eq!((run.finished, run.is_partial()), (1, true));
+    }
+
+    #[test]
+    fn heldout_and_last_selection_record_their_own_curves() {
+        let mut cfg = LifelongConfig::new(Method::Er);
+        cfg.selection = Selection::HeldoutNll;
+        // NLL: lower is better; task 1's ties keep the earliest
+        let states = [state(0, [-1.5, -2.0], 2), state(1, [0.3, 0.3], 1)];
+        let res = build_results(&cfg, &manifest(), &states, &[]).unwrap();
+        let sel = &res.selection;
+        assert_eq!(sel.source, SelectionSource::HeldoutNll);
+        assert_eq!(sel.nll, Some(vec![vec![-1.5, -2.0], vec![0.3, 0.3]]));
+        assert_eq!((sel.success.as_ref(), sel.episodes, &sel.chosen), (None, None, &vec![1, 0]));
+        assert!(res.matrix.is_empty() && res.report_episodes.is_none());
+
+        cfg.selection = Selection::Last;
+        let states = [state(0, [0.0, 0.0], 2), state(1, [0.0, 0.0], 2)];
+        let res = build_results(&cfg, &manifest(), &states, &[]).unwrap();
+        let sel = &res.selection;
+        assert_eq!((sel.source, &sel.epochs, &sel.chosen), (SelectionSource::Last, &vec![2], &vec![0, 0]));
+        assert!(sel.success.is_none() && sel.nll.is_none() && sel.episodes.is_none());
+    }
 }

@@ -3,7 +3,7 @@
 //!
 //! | module | what it is |
 //! |---|---|
-//! | [`results`] | serde types of `results.json` (`pipelines/RUNS.md`), the loader and its checks |
+//! | [`results`] | the `results.json` loader and its checks (the serde types are [`crate::results`]'s, shared with the learner) |
 //! | [`plots`] | the figures: success matrix, learning curves, expert activation, coefficient trajectory, storage, wall time |
 //! | [`svg`] | a small SVG writer |
 //!
@@ -22,6 +22,8 @@ use std::io::{Read as _, Write as _};
 use std::path::{Path, PathBuf};
 
 pub use results::{load_run, Params, Results, Run, Seconds, Selection, SelectionSource, Trajectory, FORMAT};
+
+use crate::metrics::Metrics;
 
 use plots::{human_bytes, human_seconds};
 
@@ -129,33 +131,29 @@ fn comparison_table(md: &mut String, runs: &[Run], members: &[usize]) {
         "| run | method | tasks | FWT | NBT | AUC | Final SR | episodes per task: report (selection) | trainable params | coef. replay | ER storage (20%) | wall time |"
     );
     let _ = writeln!(md, "|---|---|---|---|---|---|---|---|---|---|---|---|");
-    let mut proxy = false;
+    let mut no_curves = false;
+    let mut no_eval = false;
     for &i in members {
         let run = &runs[i];
         let r = &run.results;
-        let m = &run.metrics;
-        let nll = r.selection.source == SelectionSource::HeldoutNll && !run.is_multitask();
-        proxy |= nll;
-        let mark = if nll { " †" } else { "" };
+        let [fwt, nbt, auc, final_sr] = metric_cells(run.metrics.as_ref());
+        // FWT and AUC need the closed-loop selection curves S(K,K,e)
+        let curveless = run.metrics.is_some() && !run.is_multitask() && r.selection.success.is_none();
+        no_curves |= curveless;
+        no_eval |= run.metrics.is_none();
+        let mark = if curveless { " †" } else { "" };
         let tasks = if run.is_partial() {
             format!("{} of {} (partial)", run.finished, r.tasks.len())
         } else {
             r.tasks.len().to_string()
         };
-        let selection = match r.selection.source {
-            SelectionSource::ClosedLoop => r.selection.episodes.to_string(),
-            _ => "—".to_string(),
-        };
+        let selection = r.selection.episodes.map_or("—".into(), |e| e.to_string());
         let _ = writeln!(
             md,
-            "| {} | {} | {tasks} | {}{mark} | {} | {}{mark} | {:.3} | {} ({selection}) | {} | {} | {} | {} |",
+            "| {} | {} | {tasks} | {fwt}{mark} | {nbt} | {auc}{mark} | {final_sr} | {} ({selection}) | {} | {} | {} | {} |",
             i + 1,
             cell_text(&r.method),
-            opt3(m.fwt),
-            opt3(m.nbt),
-            opt3(m.auc),
-            m.final_sr,
-            r.report_episodes,
+            r.report_episodes.map_or("—".into(), |e| e.to_string()),
             r.params.trainable.last().map_or("—".into(), u64::to_string),
             r.replay_bytes.as_ref().and_then(|b| b.last()).map_or("—".into(), |&b| human_bytes(b)),
             r.er_bytes.as_ref().and_then(|b| b.last()).map_or("—".into(), |&b| human_bytes(b)),
@@ -163,11 +161,14 @@ fn comparison_table(md: &mut String, runs: &[Run], members: &[usize]) {
         );
     }
     let _ = writeln!(md);
-    if proxy {
+    if no_curves {
         let _ = writeln!(
             md,
-            "† selection by held-out NLL: the selection curves in FWT and AUC are exp(−NLL) proxies, not success rates.\n"
+            "† selection by held-out NLL or the last epoch: no closed-loop selection curves S(K,K,e), so no FWT or AUC.\n"
         );
+    }
+    if no_eval {
+        let _ = writeln!(md, "Runs without a closed-loop evaluator (no `matrix`) have no success metrics.\n");
     }
     let _ = writeln!(
         md,
@@ -219,44 +220,53 @@ fn run_section(md: &mut String, files: &mut Vec<(PathBuf, String)>, index: usize
         let _ = writeln!(md, "- method: {note}");
     }
     let epochs: Vec<String> = sel.epochs.iter().map(u32::to_string).collect();
-    let episodes = match sel.source {
-        SelectionSource::ClosedLoop => format!("{} episodes per task and evaluated epoch", sel.episodes),
-        SelectionSource::HeldoutNll => format!("no simulator episodes (`selection.episodes` = {})", sel.episodes),
+    let episodes = match sel.episodes {
+        Some(e) => format!("{e} episodes per task and evaluated epoch"),
+        None => "no simulator episodes".to_string(),
     };
     let _ = writeln!(
         md,
         "- selection: {} (`{}`), {episodes}, epochs {}",
         sel.source.describe(),
-        source_name(sel.source),
+        sel.source.name(),
         epochs.join(", ")
     );
     if run.is_multitask() {
         let chosen = sel.chosen.first().and_then(|&c| sel.epochs.get(c)).map_or("—".into(), u32::to_string);
         let _ = writeln!(md, "- chosen epoch (earliest best of the run's own selection curve): {chosen}");
     }
-    let _ = writeln!(md, "- report set: {} episodes per task", r.report_episodes);
-    let m = &run.metrics;
-    let _ = writeln!(
-        md,
-        "- FWT {} · NBT {} · AUC {} · Final SR {:.3}\n",
-        opt3(m.fwt),
-        opt3(m.nbt),
-        opt3(m.auc),
-        m.final_sr
-    );
+    match r.report_episodes {
+        Some(e) => {
+            let _ = writeln!(md, "- report set: {e} episodes per task");
+        }
+        None => {
+            let _ = writeln!(md, "- report set: not evaluated (no closed-loop evaluator)");
+        }
+    }
+    let [fwt, nbt, auc, final_sr] = metric_cells(run.metrics.as_ref());
+    let _ = writeln!(md, "- FWT {fwt} · NBT {nbt} · AUC {auc} · Final SR {final_sr}\n");
 
     // Per-task table.
     let last = r.matrix.last().map(Vec::as_slice).unwrap_or(&[]);
-    let _ = writeln!(md, "| K | task id | task | e* (epoch) | S(K,K) | S(last,K) | trainable params |");
-    let _ = writeln!(md, "|---|---|---|---|---|---|---|");
+    let nll = sel.nll.as_deref();
+    let nll_head = if nll.is_some() { " held-out NLL at e* |" } else { "" };
+    let _ = writeln!(md, "| K | task id | task | e* (epoch) |{nll_head} S(K,K) | S(last,K) | trainable params |");
+    let _ = writeln!(md, "|---|---|---|---|{}---|---|---|", if nll.is_some() { "---|" } else { "" });
     let rows = if run.is_multitask() { r.tasks.len() } else { run.finished };
     for k in 0..rows {
         let chosen = if run.is_multitask() { None } else { sel.chosen.get(k) };
         let e_star = chosen.and_then(|&c| sel.epochs.get(c)).map_or("—".into(), u32::to_string);
         let s_kk = if run.is_multitask() { None } else { r.matrix.get(k).and_then(|row| row.get(k)) };
+        let nll_cell = match nll {
+            Some(curves) => {
+                let at = sel.chosen.get(k).and_then(|&c| curves.get(k).and_then(|curve| curve.get(c)));
+                format!(" {} |", at.map_or("—".into(), |v| format!("{v:.3}")))
+            }
+            None => String::new(),
+        };
         let _ = writeln!(
             md,
-            "| {k} | {} | {} | {e_star} | {} | {} | {} |",
+            "| {k} | {} | {} | {e_star} |{nll_cell} {} | {} | {} |",
             r.task_ids.get(k).map_or("—".into(), u32::to_string),
             r.tasks.get(k).map_or("—".into(), |t| cell_text(t)),
             s_kk.map_or("—".into(), |v| format!("{v:.3}")),
@@ -270,27 +280,28 @@ fn run_section(md: &mut String, files: &mut Vec<(PathBuf, String)>, index: usize
     }
     let _ = writeln!(md);
 
-    files.push((dir.join("matrix.svg"), plots::matrix_heatmap(&r.matrix, run.is_multitask())));
-    let _ = writeln!(md, "### Success matrix\n\n![success matrix]({})\n", link("matrix.svg"));
+    if !r.matrix.is_empty() {
+        files.push((dir.join("matrix.svg"), plots::matrix_heatmap(&r.matrix, run.is_multitask())));
+        let _ = writeln!(md, "### Success matrix\n\n![success matrix]({})\n", link("matrix.svg"));
+    }
 
-    let held: Vec<f64> =
-        if run.is_multitask() { Vec::new() } else { (0..run.finished).map(|k| r.matrix[k][k]).collect() };
-    let proxy = sel.source == SelectionSource::HeldoutNll;
-    let titles: Vec<String> = if run.is_multitask() {
-        vec!["all tasks (multitask)".to_string()]
-    } else {
-        (0..run.finished).map(|k| format!("task {k}")).collect()
-    };
-    let curves = plots::Curves {
-        epochs: &sel.epochs,
-        success: &sel.success,
-        chosen: &sel.chosen,
-        held_at: &held,
-        titles: &titles,
-        proxy,
-    };
-    files.push((dir.join("curves.svg"), plots::learning_curves(&curves)));
-    let _ = writeln!(md, "### Learning curves (selection set)\n\n![learning curves]({})\n", link("curves.svg"));
+    if let Some(success) = &sel.success {
+        // S(K,K) from e* on; without a report evaluation, the curve alone
+        let held: Vec<f64> = if run.is_multitask() || r.matrix.is_empty() {
+            Vec::new()
+        } else {
+            (0..run.finished).map(|k| r.matrix[k][k]).collect()
+        };
+        let titles: Vec<String> = if run.is_multitask() {
+            vec!["all tasks (multitask)".to_string()]
+        } else {
+            (0..run.finished).map(|k| format!("task {k}")).collect()
+        };
+        let curves =
+            plots::Curves { epochs: &sel.epochs, success, chosen: &sel.chosen, held_at: &held, titles: &titles };
+        files.push((dir.join("curves.svg"), plots::learning_curves(&curves)));
+        let _ = writeln!(md, "### Learning curves (selection set)\n\n![learning curves]({})\n", link("curves.svg"));
+    }
 
     let names = r.submodules.as_deref().unwrap_or(&[]);
     if let Some(activation) = &r.activation {
@@ -299,9 +310,12 @@ fn run_section(md: &mut String, files: &mut Vec<(PathBuf, String)>, index: usize
             writeln!(md, "### Expert activation per sub-module\n\n![expert activation]({})\n", link("activation.svg"));
     }
     if let Some(t) = &r.trajectory {
-        let task = r.tasks.get(t.task).map_or(String::new(), |n| format!(" ({n})"));
-        let caption =
-            format!("router coefficients over one episode: task {}{task}, initial state {}", t.task, t.init_state);
+        let id = r.task_ids.get(t.task).map_or("—".into(), u32::to_string);
+        let name = r.tasks.get(t.task).map_or(String::new(), |n| format!(": {n}"));
+        let caption = format!(
+            "router coefficients over one episode: task K = {} (suite task {id}{name}), initial state {}",
+            t.task, t.init_state
+        );
         files.push((dir.join("trajectory.svg"), plots::trajectory_lines(names, &t.coefficients, &caption)));
         let _ = writeln!(
             md,
@@ -342,11 +356,10 @@ fn run_section(md: &mut String, files: &mut Vec<(PathBuf, String)>, index: usize
     }
 }
 
-fn source_name(s: SelectionSource) -> &'static str {
-    match s {
-        SelectionSource::ClosedLoop => "closed-loop",
-        SelectionSource::HeldoutNll => "heldout-nll",
-    }
+/// FWT, NBT, AUC, Final SR to three decimals, "—" where undefined (no closed-loop
+/// evaluation: all four).
+fn metric_cells(m: Option<&Metrics>) -> [String; 4] {
+    [opt3(m.and_then(|m| m.fwt)), opt3(m.and_then(|m| m.nbt)), opt3(m.and_then(|m| m.auc)), opt3(m.map(|m| m.final_sr))]
 }
 
 fn opt3(v: Option<f64>) -> String {

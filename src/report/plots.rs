@@ -55,14 +55,12 @@ pub struct Curves<'a> {
     pub held_at: &'a [f64],
     /// Panel titles.
     pub titles: &'a [String],
-    /// The values are exp(−NLL) proxies, not success rates.
-    pub proxy: bool,
 }
 
 /// One panel per task: the selection curve S_{K,K,e}, the chosen epoch e*_K (earliest
 /// best), and the held part: S_{K,K} on the report set from e*_K to the last epoch.
 pub fn learning_curves(c: &Curves) -> String {
-    let Curves { epochs, success, chosen, held_at, titles, proxy } = *c;
+    let Curves { epochs, success, chosen, held_at, titles } = *c;
     let (pw, ph) = (210.0, 150.0);
     let (ml, mr, mt, mb) = (34.0, 10.0, 22.0, 28.0);
     let n = success.len().max(1);
@@ -107,7 +105,7 @@ pub fn learning_curves(c: &Curves) -> String {
         svg.rect((rx - 3.0, ry - 3.0, 6.0, 6.0), series(1), "report", &format!("S({k}, {k}) = {s_kk:.3}, report set"));
     }
     let ly = nrow as f64 * ph + 14.0;
-    let what = if proxy { "exp(−NLL) proxy on the selection set" } else { "selection-set success" };
+    let what = "selection-set success";
     svg.line((10.0, ly - 4.0), (30.0, ly - 4.0), series(0), "legend");
     svg.text((34.0, ly), SMALL, Anchor::Start, "black", &format!("{what} per evaluated epoch; ● e* (earliest best)"));
     if !held_at.is_empty() {

@@ -1,165 +1,19 @@
-//! `results.json` (format `dmpel.results`, `pipelines/RUNS.md`): the serde types, the
-//! loader and the checks that make the numbers safe to plot and to feed to [`metrics`].
+//! `results.json` (format `dmpel.results`, `pipelines/RUNS.md`): the loader and the
+//! checks that make the numbers safe to plot and to feed to [`metrics`]. The serde types
+//! are [`crate::results`]'s, shared with the learner that writes the file.
 //!
 //! Unknown keys are ignored; the fields a method may not have (`submodules`, `experts`,
-//! `replay_bytes`, `er_bytes`, `storage_bytes`, `activation`, `trajectory`) are optional. A run that is
-//! still going (`matrix` shorter than `tasks`) loads as a partial run: its metrics cover
-//! the finished tasks.
+//! `replay_bytes`, `er_bytes`, `storage_bytes`, `activation`, `trajectory`) are optional,
+//! and so is the closed-loop evaluation (`matrix`, `report_episodes`): a run without it
+//! loads without metrics. A run that is still going (fewer finished tasks than `tasks`)
+//! loads as a partial run: its metrics cover the finished tasks.
 
-use std::fmt;
 use std::path::{Path, PathBuf};
-
-use serde::de::{MapAccess, Visitor};
-use serde::ser::SerializeMap;
-use serde::{Deserialize, Deserializer, Serialize, Serializer};
 
 use super::ReportError;
 use crate::metrics::{self, Entry, Metrics, MetricsError, SuccessData};
-
-/// The value of `format`.
-pub const FORMAT: &str = "dmpel.results";
-
-/// What `dmpel-learn` writes into `RUN/results.json`.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct Results {
-    pub format: String,
-    /// `dmpel`, `seqft-full`, `seqft-frozen`, `seqft-lora`, `er`, `ewc`, `tail`, `tail-paper`, `packnet`, `iscil`, `multitask`, …
-    pub method: String,
-    pub suite: String,
-    /// κ task names in learning order.
-    pub tasks: Vec<String>,
-    /// Suite task ids, same order.
-    pub task_ids: Vec<u32>,
-    pub selection: Selection,
-    /// S_{l,K}: row l = after task l, entry K ≤ l, report set. Multitask: one row of κ.
-    pub matrix: Vec<Vec<f64>>,
-    /// Episodes per task behind every `matrix` entry.
-    pub report_episodes: u32,
-    pub params: Params,
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub submodules: Option<Vec<String>>,
-    /// Experts per sub-module after task K.
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub experts: Option<Vec<Vec<u32>>>,
-    /// Coefficient-replay storage after task K (cumulative bytes).
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub replay_bytes: Option<Vec<u64>>,
-    /// What experience replay (20% of the samples) would store after task K (bytes).
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub er_bytes: Option<Vec<u64>>,
-    /// What the method stores beyond the policy's weights after task K (PackNet: every
-    /// task's mask so far; IsCiL: every skill's prototypes; tail-paper: every task's copy of
-    /// state, fusion and head), bytes.
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub storage_bytes: Option<Vec<u64>>,
-    /// `activation[K][m][j]`: mean coefficient of expert j of sub-module m on task K's data.
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub activation: Option<Vec<Vec<Vec<f64>>>>,
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub trajectory: Option<Trajectory>,
-    /// Wall time per stage of the run (`task-00`, …), in seconds, in file order.
-    pub wall_s: Seconds,
-}
-
-/// How the checkpoint of every task was chosen.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct Selection {
-    pub source: SelectionSource,
-    /// The evaluated epochs E.
-    pub epochs: Vec<u32>,
-    /// S_{K,K,e}: one row per task, one entry per evaluated epoch.
-    pub success: Vec<Vec<f64>>,
-    /// Index into `epochs` of e*_K, the earliest best.
-    pub chosen: Vec<usize>,
-    /// Episodes per task behind every `success` entry.
-    pub episodes: u32,
-}
-
-/// What the selection numbers are.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(rename_all = "kebab-case")]
-pub enum SelectionSource {
-    /// Closed-loop success in the simulator on the selection set of initial states.
-    ClosedLoop,
-    /// exp(−NLL) on held-out demonstrations: a proxy, never called success.
-    HeldoutNll,
-}
-
-impl SelectionSource {
-    pub fn describe(self) -> &'static str {
-        match self {
-            SelectionSource::ClosedLoop => "closed-loop success on the selection set of initial states",
-            SelectionSource::HeldoutNll => "exp(−NLL) on held-out demonstrations (a proxy, not a success rate)",
-        }
-    }
-}
-
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct Params {
-    /// Trainable parameters while learning task K.
-    pub trainable: Vec<u64>,
-    /// All parameters of the policy.
-    pub total: u64,
-}
-
-/// Router coefficients over one evaluation episode.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct Trajectory {
-    /// Position of the task in the learning order.
-    pub task: usize,
-    pub init_state: u32,
-    /// Per step, the (M, D) coefficients flattened row-major.
-    pub coefficients: Vec<Vec<f64>>,
-}
-
-/// Named durations in seconds, kept in the order of the file (a JSON object whose keys
-/// must be unique). Used for `wall_s` and for the main job's stages file.
-#[derive(Debug, Clone, Default, PartialEq)]
-pub struct Seconds(pub Vec<(String, f64)>);
-
-impl Seconds {
-    pub fn total(&self) -> f64 {
-        self.0.iter().map(|(_, s)| s).sum()
-    }
-}
-
-impl Serialize for Seconds {
-    fn serialize<S: Serializer>(&self, serializer: S) -> Result<S::Ok, S::Error> {
-        let mut map = serializer.serialize_map(Some(self.0.len()))?;
-        for (name, seconds) in &self.0 {
-            map.serialize_entry(name, seconds)?;
-        }
-        map.end()
-    }
-}
-
-impl<'de> Deserialize<'de> for Seconds {
-    fn deserialize<D: Deserializer<'de>>(deserializer: D) -> Result<Self, D::Error> {
-        struct SecondsVisitor;
-        impl<'de> Visitor<'de> for SecondsVisitor {
-            type Value = Seconds;
-            fn expecting(&self, f: &mut fmt::Formatter) -> fmt::Result {
-                f.write_str("an object of stage name → seconds")
-            }
-            fn visit_map<A: MapAccess<'de>>(self, mut map: A) -> Result<Seconds, A::Error> {
-                let mut out: Vec<(String, f64)> = Vec::new();
-                while let Some((name, seconds)) = map.next_entry::<String, f64>()? {
-                    if out.iter().any(|(n, _)| *n == name) {
-                        return Err(serde::de::Error::custom(format!("duplicate key `{name}`")));
-                    }
-                    if !seconds.is_finite() || seconds < 0.0 {
-                        return Err(serde::de::Error::custom(format!(
-                            "`{name}`: {seconds} is not a duration in seconds"
-                        )));
-                    }
-                    out.push((name, seconds));
-                }
-                Ok(Seconds(out))
-            }
-        }
-        deserializer.deserialize_map(SecondsVisitor)
-    }
-}
+use crate::results::JsonError;
+pub use crate::results::{Params, Results, Seconds, Selection, SelectionSource, Trajectory, FORMAT};
 
 /// A loaded, checked run.
 #[derive(Debug, Clone)]
@@ -167,8 +21,10 @@ pub struct Run {
     /// The `results.json` it came from.
     pub path: PathBuf,
     pub results: Results,
-    pub metrics: Metrics,
-    /// Tasks with a finished row in `matrix` (κ, unless the run is still going).
+    /// None: the run was not evaluated in closed loop (no `matrix`). FWT and AUC also need
+    /// closed-loop selection curves.
+    pub metrics: Option<Metrics>,
+    /// Finished tasks (κ, unless the run is still going).
     pub finished: usize,
 }
 
@@ -194,14 +50,10 @@ pub fn results_path(path: &Path) -> PathBuf {
 
 /// Reads one JSON file into `T`; errors name the file and the field (`selection.success[1][0]`).
 pub fn read_json<T: serde::de::DeserializeOwned>(path: &Path) -> Result<T, ReportError> {
-    let text = std::fs::read_to_string(path).map_err(|source| ReportError::Read { path: path.into(), source })?;
-    let mut de = serde_json::Deserializer::from_str(&text);
-    let value: T = serde_path_to_error::deserialize(&mut de).map_err(|e| {
-        let field = e.path().to_string();
-        ReportError::Field { path: path.into(), field, msg: e.into_inner().to_string() }
-    })?;
-    de.end().map_err(|e| ReportError::Field { path: path.into(), field: ".".into(), msg: e.to_string() })?;
-    Ok(value)
+    crate::results::read_json(path).map_err(|e| match e {
+        JsonError::Read { path, source } => ReportError::Read { path, source },
+        JsonError::Field { path, field, msg } => ReportError::Field { path, field, msg },
+    })
 }
 
 /// Loads and checks a run (a run directory or a `results.json`) and computes its metrics.
@@ -210,11 +62,15 @@ pub fn load_run(path: &Path) -> Result<Run, ReportError> {
     let results: Results = read_json(&path)?;
     let field_err = |field: String, msg: String| ReportError::Field { path: path.clone(), field, msg };
     let finished = check(&results).map_err(|(field, msg)| field_err(field, msg))?;
-    let metrics = if results.method == "multitask" {
-        metrics::multitask(&results.matrix[0])
-    } else {
-        metrics::lifelong(&SuccessData { curves: results.selection.success.clone(), matrix: results.matrix.clone() })
+    let metrics = match (&results.matrix[..], &results.selection.success) {
+        ([], _) => None,
+        (matrix, _) if results.method == "multitask" => Some(metrics::multitask(&matrix[0])),
+        (matrix, Some(curves)) if results.selection.source == SelectionSource::ClosedLoop => {
+            Some(metrics::lifelong(&SuccessData { curves: curves.clone(), matrix: matrix.to_vec() }))
+        }
+        (matrix, _) => Some(metrics::lifelong_without_curves(matrix)),
     }
+    .transpose()
     .map_err(|e| {
         let (field, msg) = metrics_field(&e);
         field_err(field, msg)
@@ -241,21 +97,27 @@ fn check(r: &Results) -> Checked<usize> {
         return bad("task_ids", format!("{} ids for {kappa} tasks", r.task_ids.len()));
     }
     let multitask = r.method == "multitask";
-    // Finished tasks: every per-task array has one entry per finished task.
+    // Finished tasks: every per-task array has one entry per finished task; `matrix` one
+    // row per finished task when the run was evaluated in closed loop.
     let finished = if multitask {
         match r.matrix.as_slice() {
+            [] => {}
             [row] if row.len() == kappa => {}
             [row] => return bad("matrix[0]", format!("{} entries for {kappa} tasks", row.len())),
             rows => return bad("matrix", format!("{} rows, a multitask run has one", rows.len())),
         }
         1
     } else {
-        let finished = r.matrix.len();
+        let (finished, what) = if r.matrix.is_empty() {
+            (r.params.trainable.len(), "params.trainable")
+        } else {
+            (r.matrix.len(), "matrix")
+        };
         if finished == 0 {
-            return bad("matrix", "no rows: no finished task");
+            return bad(what, "no entries: no finished task");
         }
         if finished > kappa {
-            return bad("matrix", format!("{finished} rows for {kappa} tasks"));
+            return bad(what, format!("{finished} entries for {kappa} tasks"));
         }
         for (l, row) in r.matrix.iter().enumerate() {
             if row.len() != l + 1 {
@@ -272,40 +134,14 @@ fn check(r: &Results) -> Checked<usize> {
             rate(format!("matrix[{l}][{k}]"), v)?;
         }
     }
+    match (r.matrix.is_empty(), r.report_episodes) {
+        (false, None) => return bad("report_episodes", "missing, but `matrix` is given"),
+        (true, Some(_)) => return bad("report_episodes", "given, but there is no `matrix`"),
+        (false, Some(0)) => return bad("report_episodes", "0 episodes"),
+        _ => {}
+    }
 
-    let sel = &r.selection;
-    if sel.epochs.is_empty() {
-        return bad("selection.epochs", "no evaluated epochs");
-    }
-    if !sel.epochs.windows(2).all(|w| w[0] < w[1]) {
-        return bad("selection.epochs", "not strictly increasing");
-    }
-    // A multitask run has its own selection curve only.
-    if !multitask {
-        count("selection.success", sel.success.len(), finished)?;
-    } else if sel.success.is_empty() {
-        return bad("selection.success", "no selection curve");
-    }
-    count("selection.chosen", sel.chosen.len(), sel.success.len())?;
-    for (k, curve) in sel.success.iter().enumerate() {
-        count(&format!("selection.success[{k}]"), curve.len(), sel.epochs.len())?;
-        for (e, &v) in curve.iter().enumerate() {
-            rate(format!("selection.success[{k}][{e}]"), v)?;
-        }
-        let earliest = metrics::chosen_epoch(curve).unwrap_or(0);
-        if sel.chosen[k] != earliest {
-            return bad(
-                format!("selection.chosen[{k}]"),
-                format!("{} but the earliest best of selection.success[{k}] is index {earliest}", sel.chosen[k]),
-            );
-        }
-    }
-    if sel.episodes == 0 {
-        return bad("selection.episodes", "0 episodes");
-    }
-    if r.report_episodes == 0 {
-        return bad("report_episodes", "0 episodes");
-    }
+    check_selection(&r.selection, if multitask { None } else { Some(finished) })?;
 
     count("params.trainable", r.params.trainable.len(), finished)?;
     if let Some(bytes) = &r.replay_bytes {
@@ -316,6 +152,15 @@ fn check(r: &Results) -> Checked<usize> {
     }
     if let Some(bytes) = &r.storage_bytes {
         count("storage_bytes", bytes.len(), finished)?;
+    }
+    for (field, n) in [
+        ("losses", r.losses.as_ref().map(Vec::len)),
+        ("grad_norm", r.grad_norm.as_ref().map(Vec::len)),
+        ("replay_loss", r.replay_loss.as_ref().map(Vec::len)),
+    ] {
+        if let Some(n) = n {
+            count(field, n, finished)?;
+        }
     }
     let needs_submodules = r.experts.is_some() || r.activation.is_some() || r.trajectory.is_some();
     let m = match &r.submodules {
@@ -358,6 +203,14 @@ fn check(r: &Results) -> Checked<usize> {
         if t.task >= limit {
             return bad("trajectory.task", format!("{} but the run has {limit} finished tasks", t.task));
         }
+        if let Some(id) = t.task_id {
+            if r.task_ids[t.task] != id {
+                return bad(
+                    "trajectory.task_id",
+                    format!("{id} but the task at position {} has id {}", t.task, r.task_ids[t.task]),
+                );
+            }
+        }
         let Some(first) = t.coefficients.first() else {
             return bad("trajectory.coefficients", "no steps");
         };
@@ -375,6 +228,89 @@ fn check(r: &Results) -> Checked<usize> {
         }
     }
     Ok(finished)
+}
+
+/// The selection record: the curves its source has and only those, one per finished task
+/// (`finished`; None: multitask, one curve of its own), and e* the earliest best of each.
+fn check_selection(sel: &Selection, finished: Option<usize>) -> Checked<()> {
+    if sel.epochs.is_empty() {
+        return bad("selection.epochs", "no evaluated epochs");
+    }
+    if !sel.epochs.windows(2).all(|w| w[0] < w[1]) {
+        return bad("selection.epochs", "not strictly increasing");
+    }
+    let source = sel.source.name();
+    let absent = |field: &str, given: bool| -> Checked<()> {
+        if given {
+            bad(format!("selection.{field}"), format!("given, but selection.source is \"{source}\""))
+        } else {
+            Ok(())
+        }
+    };
+    let rows = |field: &str, n: usize| -> Checked<()> {
+        match finished {
+            Some(f) => count(field, n, f),
+            None if n == 0 => bad(field, "no selection curve"),
+            None => Ok(()),
+        }
+    };
+    let missing =
+        |field: &str| bad(format!("selection.{field}"), format!("missing, but selection.source is \"{source}\""));
+    // e* per task: the earliest best of its curve (`last`: the last epoch)
+    let earliest: Vec<usize> = match sel.source {
+        SelectionSource::ClosedLoop => {
+            absent("nll", sel.nll.is_some())?;
+            let Some(success) = &sel.success else { return missing("success") };
+            match sel.episodes {
+                None => return missing("episodes"),
+                Some(0) => return bad("selection.episodes", "0 episodes"),
+                Some(_) => {}
+            }
+            rows("selection.success", success.len())?;
+            for (k, curve) in success.iter().enumerate() {
+                count(&format!("selection.success[{k}]"), curve.len(), sel.epochs.len())?;
+                for (e, &v) in curve.iter().enumerate() {
+                    rate(format!("selection.success[{k}][{e}]"), v)?;
+                }
+            }
+            success.iter().map(|c| metrics::chosen_epoch(c).unwrap_or(0)).collect()
+        }
+        SelectionSource::HeldoutNll => {
+            absent("success", sel.success.is_some())?;
+            absent("episodes", sel.episodes.is_some())?;
+            let Some(nll) = &sel.nll else { return missing("nll") };
+            rows("selection.nll", nll.len())?;
+            for (k, curve) in nll.iter().enumerate() {
+                count(&format!("selection.nll[{k}]"), curve.len(), sel.epochs.len())?;
+                for (e, &v) in curve.iter().enumerate() {
+                    if !v.is_finite() {
+                        return bad(format!("selection.nll[{k}][{e}]"), format!("{v} is not a finite NLL"));
+                    }
+                }
+            }
+            // the earliest lowest NLL: the earliest best of the negated curve
+            nll.iter().map(|c| metrics::chosen_epoch(&c.iter().map(|v| -v).collect::<Vec<_>>()).unwrap_or(0)).collect()
+        }
+        SelectionSource::Last => {
+            absent("success", sel.success.is_some())?;
+            absent("nll", sel.nll.is_some())?;
+            absent("episodes", sel.episodes.is_some())?;
+            rows("selection.chosen", sel.chosen.len())?;
+            vec![sel.epochs.len() - 1; sel.chosen.len()]
+        }
+    };
+    count("selection.chosen", sel.chosen.len(), earliest.len())?;
+    for (k, (&chosen, &e)) in sel.chosen.iter().zip(&earliest).enumerate() {
+        if chosen != e {
+            let what = match sel.source {
+                SelectionSource::ClosedLoop => format!("the earliest best of selection.success[{k}]"),
+                SelectionSource::HeldoutNll => format!("the earliest lowest of selection.nll[{k}]"),
+                SelectionSource::Last => "the last epoch".to_string(),
+            };
+            return bad(format!("selection.chosen[{k}]"), format!("{chosen} but {what} is index {e}"));
+        }
+    }
+    Ok(())
 }
 
 fn count(field: &str, found: usize, expected: usize) -> Checked<()> {
