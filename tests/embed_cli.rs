@@ -414,3 +414,44 @@ fn lerobot_outputs_cache_unchanged() {
     assert_eq!(f.record()["image_flip"], "none");
     assert_eq!(f.record()["instruction"], "put the black bowl on the plate");
 }
+
+/// `--list` names each cache without loading an encoder (no weights needed), and
+/// `--only FILE` caches that one file, the same bytes as caching them all.
+#[test]
+fn list_and_only_shard_a_run_into_identical_caches() {
+    let tmp = tempfile::tempdir().unwrap();
+    let weights = write_weights(&tmp.path().join("clip"), &tiny_config(), 1);
+    let p = prepared(tmp.path());
+    let other = p.with_file_name("other_demo.mcap");
+    std::fs::copy(&p, &other).unwrap();
+    let dir = p.parent().unwrap();
+    let (whole, shards) = (tmp.path().join("whole"), tmp.path().join("shards"));
+    let l = run(&["cache-embeddings", s(dir), "--cache-dir", s(&shards), "--list", "--weights", "/nonexistent"]);
+    assert!(l.status.success(), "{}", stderr(&l));
+    assert!(!shards.exists(), "--list wrote nothing");
+    let listed: Vec<serde_json::Value> = stdout(&l).lines().map(|x| serde_json::from_str(x).unwrap()).collect();
+    let want: Vec<(PathBuf, PathBuf)> = [&other, &p]
+        .iter()
+        .map(|f| {
+            let name = f.file_name().unwrap().to_str().unwrap().replace(".mcap", ".clip.mcap");
+            (f.to_path_buf(), shards.join(name))
+        })
+        .collect();
+    let got: Vec<(PathBuf, PathBuf)> =
+        listed.iter().map(|v| (v["input"].as_str().unwrap().into(), v["output"].as_str().unwrap().into())).collect();
+    assert_eq!(got, want);
+    let o = run(&["cache-embeddings", s(dir), "--cache-dir", s(&whole), "--weights", s(&weights)]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    for (input, cache) in &want {
+        let o =
+            run(&["cache-embeddings", s(dir), "--cache-dir", s(&shards), "--weights", s(&weights), "--only", s(input)]);
+        assert!(o.status.success(), "{}", stderr(&o));
+        assert_eq!(stdout(&o).lines().count(), 1, "one file, no total: {}", stdout(&o));
+        let name = cache.file_name().unwrap();
+        assert!(std::fs::read(cache).unwrap() == std::fs::read(whole.join(name)).unwrap(), "{}", cache.display());
+    }
+    assert_eq!(entries(&shards).len(), 2, "{:?}", entries(&shards));
+    let o = run(&["cache-embeddings", s(dir), "--list", "--only", s(&tmp.path().join("x.mcap"))]);
+    assert_eq!(o.status.code(), Some(2), "{}", stderr(&o));
+    assert!(stderr(&o).contains("x.mcap: not among the inputs"), "{}", stderr(&o));
+}

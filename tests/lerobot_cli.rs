@@ -377,3 +377,72 @@ fn bad_meta_files_and_versions_are_refused() {
     let f = PreparedFile::open(out.join("put_the_black_bowl_on_the_plate.mcap")).unwrap();
     assert_eq!(f.info()["source_file"], "datasets--org--name@abc123");
 }
+
+/// What a sharded run (pipelines/ray_job.py) relies on: `--list` names every output of a
+/// mixed input set (a LeRobot dataset task by task, LIBERO files) without writing
+/// anything, and `--only INPUT [--task-index N]` writes exactly that one output, the same
+/// bytes as the whole run writes.
+#[test]
+fn list_and_only_shard_a_run_into_identical_outputs() {
+    let dir = tempfile::tempdir().unwrap();
+    let (ds, truth) = fixture(dir.path(), "shards", "v3.0", "av1", 3);
+    let demos = dir.path().join("demos");
+    std::fs::create_dir_all(&demos).unwrap();
+    libero_fixture(2, 6, 16).write(&demos.join("a_demo.hdf5"));
+    libero_fixture(1, 5, 16).write(&demos.join("b_demo.hdf5"));
+    let (whole, shards) = (dir.path().join("whole"), dir.path().join("shards_out"));
+    let args = |out: &Path| vec!["convert".to_string(), s(&ds).into(), s(&demos).into(), "-o".into(), s(out).into()];
+    let run_with = |out: &Path, extra: &[&str]| {
+        let mut a = args(out);
+        a.extend(extra.iter().map(|x| x.to_string()));
+        run(&a.iter().map(String::as_str).collect::<Vec<_>>())
+    };
+    let l = run_with(&shards, &["--list"]);
+    assert!(l.status.success(), "{}", stderr(&l));
+    assert!(!shards.exists(), "--list wrote nothing");
+    let listed: Vec<Value> = stdout(&l).lines().map(|x| serde_json::from_str(x).unwrap()).collect();
+    let tasks = truth["tasks"].as_array().unwrap();
+    let mut want: Vec<(String, Option<i64>, String)> = (0..tasks.len())
+        .map(|i| (s(&ds).to_string(), Some(i as i64), format!("{}.mcap", stem(tasks[i].as_str().unwrap()))))
+        .collect();
+    for f in ["a_demo", "b_demo"] {
+        want.push((s(&demos.join(format!("{f}.hdf5"))).to_string(), None, format!("{f}.mcap")));
+    }
+    let got: Vec<(String, Option<i64>, String)> = listed
+        .iter()
+        .map(|v| {
+            let out = PathBuf::from(v["output"].as_str().unwrap());
+            assert_eq!(out.parent(), Some(shards.as_path()));
+            let name = out.file_name().unwrap().to_string_lossy().into_owned();
+            (v["input"].as_str().unwrap().to_string(), v["task_index"].as_i64(), name)
+        })
+        .collect();
+    assert_eq!(got, want);
+    // one output per run, each equal to the whole run's
+    let o = run_with(&whole, &[]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    for (input, task, name) in &want {
+        let mut extra = vec!["--only", input.as_str()];
+        let t = task.map(|t| t.to_string());
+        if let Some(t) = &t {
+            extra.extend(["--task-index", t.as_str()]);
+        }
+        let before = entries(&shards).len();
+        let o = run_with(&shards, &extra);
+        assert!(o.status.success(), "{}", stderr(&o));
+        assert_eq!(stdout(&o).lines().count(), 1, "one file, no total: {}", stdout(&o));
+        assert_eq!(entries(&shards).len(), before + 1, "{:?}", entries(&shards));
+        assert!(std::fs::read(shards.join(name)).unwrap() == std::fs::read(whole.join(name)).unwrap(), "{name}");
+    }
+    // what is not among the inputs is a usage error
+    let o = run_with(&shards, &["--only", s(&dir.path().join("nothing.hdf5"))]);
+    assert_eq!(o.status.code(), Some(2), "{}", stderr(&o));
+    assert!(stderr(&o).contains("nothing.hdf5: not among the inputs"), "{}", stderr(&o));
+    let o = run_with(&shards, &["--only", s(&ds), "--task-index", "7"]);
+    assert_eq!(o.status.code(), Some(2), "{}", stderr(&o));
+    assert!(stderr(&o).contains("--task-index 7"), "{}", stderr(&o));
+}
+
+fn s(p: &Path) -> &str {
+    p.to_str().unwrap()
+}

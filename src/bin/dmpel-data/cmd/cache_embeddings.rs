@@ -41,14 +41,24 @@ pub struct Args {
     /// Replace caches computed from another source or by another encoder
     #[arg(long)]
     overwrite: bool,
+    /// Print the caches this run would write, one JSON object a line (input, output),
+    /// and compute nothing (the encoder is not loaded): the work a sharded run
+    /// (pipelines/ray_job.py) hands out
+    #[arg(long)]
+    list: bool,
+    /// Cache only this prepared file (as --list prints it); repeatable
+    #[arg(long, value_name = "INPUT")]
+    only: Vec<PathBuf>,
 }
 
 pub fn run(a: Args) -> anyhow::Result<Outcome> {
     let inputs = collect_inputs(&a.inputs, &["mcap"])?;
+    let cache_of = |p: &PathBuf| {
+        a.cache_dir.clone().unwrap_or_else(|| p.parent().map(PathBuf::from).unwrap_or_default()).join(cache_name(p))
+    };
     let mut names: BTreeMap<PathBuf, &PathBuf> = BTreeMap::new();
     for p in &inputs {
-        let dir = a.cache_dir.clone().unwrap_or_else(|| p.parent().map(PathBuf::from).unwrap_or_default());
-        let out = dir.join(cache_name(p));
+        let out = cache_of(p);
         if let Some(prev) = names.insert(out.clone(), p) {
             return Err(UsageError(format!(
                 "{} and {} would both be cached as {}",
@@ -59,6 +69,19 @@ pub fn run(a: Args) -> anyhow::Result<Outcome> {
             .into());
         }
     }
+    for p in &a.only {
+        if !inputs.contains(p) {
+            return Err(UsageError(format!("--only {}: not among the inputs", p.display())).into());
+        }
+    }
+    if a.list {
+        for p in inputs.iter().filter(|p| a.only.is_empty() || a.only.contains(p)) {
+            let l = serde_json::json!({"input": p.display().to_string(), "output": cache_of(p).display().to_string()});
+            println!("{l}");
+        }
+        return Ok(Outcome::Ok);
+    }
+    let inputs: Vec<PathBuf> = inputs.into_iter().filter(|p| a.only.is_empty() || a.only.contains(p)).collect();
     if let Some(d) = &a.cache_dir {
         std::fs::create_dir_all(d).with_context(|| format!("cannot create cache folder {}", d.display()))?;
     }

@@ -52,6 +52,18 @@ pub struct Args {
     /// Replace outputs that were converted from a different source
     #[arg(long)]
     overwrite: bool,
+    /// Print the outputs this run would write, one JSON object a line (output, input,
+    /// task_index for a LeRobot task, what), and convert nothing: the work a sharded run
+    /// (pipelines/ray_job.py) hands out
+    #[arg(long)]
+    list: bool,
+    /// Convert only this input (a file or LeRobot dataset folder, as --list prints it);
+    /// repeatable. Other inputs are left out unread
+    #[arg(long, value_name = "INPUT")]
+    only: Vec<PathBuf>,
+    /// LeRobot: convert only the task with this index; repeatable
+    #[arg(long, value_name = "N")]
+    task_index: Vec<i64>,
 }
 
 /// One output to write.
@@ -87,15 +99,33 @@ impl Job {
 pub fn run(a: Args) -> anyhow::Result<Outcome> {
     let mut rules = a.preset.map(|p| p.rules()).unwrap_or_default();
     rules.extend(a.map.iter().cloned());
+    let chosen = |p: &PathBuf| a.only.is_empty() || a.only.contains(p);
     let mut hdf5_inputs = Vec::new();
     let mut jobs = Vec::new();
+    // Each job's input as named (a LeRobot dataset's folder, a LIBERO file): what --only takes.
+    let mut job_inputs: Vec<PathBuf> = Vec::new();
+    // LeRobot inputs whose plan failed: with --list, listed for their own run to report.
+    let mut unplanned: Vec<PathBuf> = Vec::new();
     let mut failed: Vec<String> = Vec::new();
+    let mut seen: Vec<PathBuf> = Vec::new();
     for p in &a.inputs {
         if p.is_dir() {
             if let Some(root) = lerobot::dataset_root(p) {
+                if !chosen(p) {
+                    continue;
+                }
+                seen.push(p.clone());
                 match lerobot::plan(&root, &rules, a.keep_compressed) {
-                    Ok(plan) => jobs.extend(task_jobs(plan).into_iter().map(Job::LeRobot)),
+                    Ok(plan) => {
+                        for t in task_jobs(plan) {
+                            if a.task_index.is_empty() || a.task_index.contains(&t.task_index) {
+                                jobs.push(Job::LeRobot(t));
+                                job_inputs.push(p.clone());
+                            }
+                        }
+                    }
                     Err(e @ lerobot::LeRobotError::Usage(_)) => return Err(UsageError(e.to_string()).into()),
+                    Err(_) if a.list => unplanned.push(p.clone()),
                     Err(e) => {
                         eprintln!("error: {e}");
                         failed.push(p.display().to_string());
@@ -107,7 +137,22 @@ pub fn run(a: Args) -> anyhow::Result<Outcome> {
         hdf5_inputs.push(p.clone());
     }
     if !hdf5_inputs.is_empty() {
-        jobs.extend(collect_inputs(&hdf5_inputs, &["hdf5", "h5"])?.into_iter().map(Job::Libero));
+        for f in collect_inputs(&hdf5_inputs, &["hdf5", "h5"])?.into_iter().filter(chosen) {
+            seen.push(f.clone());
+            jobs.push(Job::Libero(f.clone()));
+            job_inputs.push(f);
+        }
+    }
+    let unplanned_any = !unplanned.is_empty() || !failed.is_empty();
+    for p in &a.only {
+        if !seen.contains(p) {
+            return Err(UsageError(format!("--only {}: not among the inputs", p.display())).into());
+        }
+    }
+    for n in &a.task_index {
+        if !jobs.iter().any(|j| matches!(j, Job::LeRobot(t) if t.task_index == *n)) && !unplanned_any {
+            return Err(UsageError(format!("--task-index {n}: no LeRobot input has a task with this index")).into());
+        }
     }
     let mut names: BTreeMap<String, String> = BTreeMap::new();
     for j in &jobs {
@@ -120,6 +165,24 @@ pub fn run(a: Args) -> anyhow::Result<Outcome> {
             ))
             .into());
         }
+    }
+    if a.list {
+        for p in &unplanned {
+            let p = p.display().to_string();
+            println!("{}", serde_json::json!({"input": p, "what": p}));
+        }
+        for (j, p) in jobs.iter().zip(&job_inputs) {
+            let mut l = serde_json::json!({
+                "input": p.display().to_string(),
+                "output": a.output.join(j.output_name()).display().to_string(),
+                "what": j.describe(),
+            });
+            if let Job::LeRobot(t) = j {
+                l["task_index"] = t.task_index.into();
+            }
+            println!("{l}");
+        }
+        return Ok(Outcome::Ok);
     }
     std::fs::create_dir_all(&a.output)
         .with_context(|| format!("cannot create output folder {}", a.output.display()))?;
