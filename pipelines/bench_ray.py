@@ -52,7 +52,7 @@ def convert_locally(binary: str, work: Path) -> tuple[float, float]:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--dmpel-data", required=True)
-    ap.add_argument("--files", type=int, default=8)
+    ap.add_argument("--files", type=int, default=16)
     ap.add_argument("--demos", type=int, default=6)
     ap.add_argument("--steps", type=int, default=60)
     ap.add_argument("--image", type=int, default=128)
