@@ -443,25 +443,16 @@ fn tap_path_reproduces_cached_embeddings_and_trains_experts_in_clip_blocks() {
     let manifest = st.root.join("suite-tap.json");
     let text = std::fs::read_to_string(&st.manifest).expect("manifest").replace("caches/", "caches-tap/");
     std::fs::write(&manifest, text).expect("write manifest");
+    // one epoch on the tap path, lr 3e-3, batch 16; `extra` names the method and the like
+    let tap_run = |run: &Path, extra: &[&str]| {
+        let mut args = vec!["lifelong", "--manifest", s(&manifest), "--pretrained", s(&st.pretrained)];
+        args.extend(["--tap-block", "1", "--epochs", "1", "--lr", "3e-3", "--batch", "16"]);
+        args.extend_from_slice(extra);
+        args.extend(["-o", s(run)]);
+        learn(&args)
+    };
     let run = st.root.join("run-tap");
-    let o = learn(&[
-        "lifelong",
-        "--manifest",
-        s(&manifest),
-        "--pretrained",
-        s(&st.pretrained),
-        "--tap-block",
-        "1",
-        "--epochs",
-        "1",
-        "--lr",
-        "3e-3",
-        "--batch",
-        "16",
-        "-o",
-        s(&run),
-    ]);
-    ok(&o, "lifelong --tap-block 1");
+    ok(&tap_run(&run, &[]), "lifelong --tap-block 1");
     let t = tensors(&run.join("task-02"), "policy.safetensors");
     let q = "encoders.clip.vision_model.encoder.layers.1.self_attn.q_proj";
     assert!(t.contains_key(&format!("{q}.experts.2.a")), "no experts on the CLIP block's q");
@@ -471,28 +462,7 @@ fn tap_path_reproduces_cached_embeddings_and_trains_experts_in_clip_blocks() {
     assert!(same(&t[&format!("{q}.weight")], &pre[&format!("{q}.weight")]), "the frozen CLIP weight changed");
     // L2M on the tap path: its pool of rank-8 modulators in the CLIP blocks' q and v too
     let run = st.root.join("run-tap-l2m");
-    let o = learn(&[
-        "lifelong",
-        "--method",
-        "l2m",
-        "--manifest",
-        s(&manifest),
-        "--pretrained",
-        s(&st.pretrained),
-        "--tap-block",
-        "1",
-        "--epochs",
-        "1",
-        "--lr",
-        "3e-3",
-        "--batch",
-        "16",
-        "--stop-after",
-        "1",
-        "-o",
-        s(&run),
-    ]);
-    ok(&o, "lifelong --method l2m --tap-block 1");
+    ok(&tap_run(&run, &["--method", "l2m", "--stop-after", "1"]), "lifelong --method l2m --tap-block 1");
     let t = tensors(&run.join("task-00"), "policy.safetensors");
     assert_eq!(t[&format!("{q}.experts.29.a")].dims(), [64, 8], "L2M's pool in the CLIP block's q");
     assert!(
