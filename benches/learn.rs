@@ -45,7 +45,7 @@ fn main() -> anyhow::Result<()> {
     let reps: usize = env("DMPEL_BENCH_REPS", "3").parse()?;
     let batch = 32;
     let cams = vec!["obs/agentview_rgb".to_string(), "obs/eye_in_hand_rgb".to_string()];
-    println!("preset  experts  step_ms  samples/s  GFLOP/s  flops/step(cached)  flops/step(re-run encoders)  ratio");
+    println!("preset  experts  step_ms  samples/s  GFLOP/s  flops/step(cached)  flops/step(re-run encoders)  ratio  trainable");
     for preset in env("DMPEL_BENCH_PRESETS", "cpu,paper").split(',') {
         let cfg = match preset {
             "cpu" => PolicyConfig::cpu(cams.clone()),
@@ -63,6 +63,7 @@ fn main() -> anyhow::Result<()> {
         let router = Router::new(rc, 1, DType::F32, &dev)?;
         let mut vars = policy.expert_vars();
         vars.extend(router.named_vars().into_iter().map(|(_, v)| v));
+        let trainable: usize = vars.iter().map(|v| v.elem_count()).sum();
         let mut trainer = Trainer::new(vars, OptimConfig::default(), 1000)?;
         let t = cfg.context;
         let x = Inputs {
@@ -96,7 +97,7 @@ fn main() -> anyhow::Result<()> {
         let enc = cfg.clip.vision_flops(128) * (cfg.cameras.len() * t) as f64 * batch as f64;
         let f_rerun = f_cached + enc;
         println!(
-            "{preset:6}  {d:7}  {:7.1}  {:9.1}  {:7.2}  {:18.3e}  {:27.3e}  {:5.1}x",
+            "{preset:6}  {d:7}  {:7.1}  {:9.1}  {:7.2}  {:18.3e}  {:27.3e}  {:5.1}x  {trainable}",
             best * 1e3,
             batch as f64 / best,
             f_cached / best / 1e9,
