@@ -20,7 +20,7 @@ use serde::de::{MapAccess, Visitor};
 use serde::ser::SerializeMap;
 use serde::{Deserialize, Deserializer, Serialize, Serializer};
 
-use crate::learn::train::GradStats;
+use crate::learn::method::Method;
 
 /// The value of `results.json`'s `format`.
 pub const FORMAT: &str = "dmpel.results";
@@ -32,7 +32,7 @@ pub const EVAL_FORMAT: &str = "dmpel.eval";
 pub struct Results {
     pub format: String,
     /// `dmpel`, `seqft-full`, `seqft-frozen`, `seqft-lora`, `er`, `ewc`, `tail`, `tail-paper`, `packnet`, `iscil`, `l2m`, `multitask`
-    pub method: String,
+    pub method: Method,
     pub suite: String,
     /// κ task names in learning order (every task of the run, finished or not).
     pub tasks: Vec<String>,
@@ -139,6 +139,31 @@ pub struct Params {
     pub trainable: Vec<u64>,
     /// All parameters of the policy.
     pub total: u64,
+}
+
+/// Gradient norms (before clipping) of the steps of one epoch: what the trainer counts
+/// (`learn::train::Trainer::take_grad_stats`) and `results.json`'s `grad_norm` records.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct GradStats {
+    pub steps: usize,
+    /// Mean and largest norm over the steps with a finite norm.
+    pub mean: f64,
+    pub max: f64,
+    /// Steps whose norm exceeded the clip (scaled down).
+    pub clipped: usize,
+    /// Steps skipped for a non-finite norm.
+    pub skipped: usize,
+}
+
+impl GradStats {
+    /// `grad norm mean 3.2 max 41.0, clipped 2/120 steps` (and the skipped steps, if any).
+    pub fn summary(&self) -> String {
+        let skipped = if self.skipped > 0 { format!(", {} skipped (not finite)", self.skipped) } else { String::new() };
+        format!(
+            "grad norm mean {:.3} max {:.3}, clipped {}/{} steps{skipped}",
+            self.mean, self.max, self.clipped, self.steps
+        )
+    }
 }
 
 /// Router coefficients over one evaluation episode.

@@ -619,9 +619,9 @@ fn runtime_on_raw_frames_matches_the_training_path_on_caches() {
 /// One run of [`runtime_on_raw_frames_matches_the_training_path_on_caches`] with the
 /// router averaging `window`'s steps.
 fn runtime_matches_training_path(st: &Setup, stats: &dmpel::learn::normalize::InputStats, window: RouterWindow) {
+    use dmpel::learn::coefficients::inference_coefficients;
     use dmpel::learn::data::{cache_batch, Manifest, Sample, Source, TaskData};
     use dmpel::learn::gmm::ActionChoice;
-    use dmpel::learn::lifelong::inference_coefficients;
     use dmpel::learn::runtime::{PolicyRuntime, RuntimeOptions};
     let run = st.root.join(format!("run-runtime-{}", window.name()));
     ok(&lifelong("dmpel", &run, &["--stop-after", "1", "--router-window", window.name()]), "lifelong");

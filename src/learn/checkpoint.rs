@@ -23,6 +23,7 @@ use super::lora::Expert;
 use super::policy::{Policy, PolicyConfig};
 use super::router::{Router, RouterConfig};
 use crate::embed::preprocess::ImageSize;
+use crate::embed::StoreDType;
 
 pub const POLICY_JSON: &str = "policy.json";
 pub const POLICY_WEIGHTS: &str = "policy.safetensors";
@@ -46,8 +47,8 @@ fn opengl() -> String {
     "opengl".into()
 }
 
-fn f16_name() -> String {
-    "f16".into()
+fn f16_store() -> StoreDType {
+    StoreDType::F16
 }
 
 /// What a lifelong checkpoint is.
@@ -94,8 +95,8 @@ pub struct PolicyMeta {
     #[serde(default = "opengl")]
     pub image_convention: String,
     /// Storage type of the caches it trained on: the runtime rounds its embeddings alike.
-    #[serde(default = "f16_name")]
-    pub cache_dtype: String,
+    #[serde(default = "f16_store")]
+    pub cache_dtype: StoreDType,
     /// Lifelong slot of the last task trained, and the instructions of every slot so far.
     pub slot: usize,
     pub instructions: Vec<String>,

@@ -30,7 +30,7 @@ use crate::embed::tokenizer::{ClipTokenizer, TEXT_TOKENS};
 
 pub struct PretrainOptions {
     pub manifest: Manifest,
-    pub preset: String,
+    pub preset: Preset,
     pub clip: Option<PathBuf>,
     pub epochs: usize,
     pub batch: usize,
@@ -45,12 +45,22 @@ pub struct PretrainOptions {
 
 pub const CAMERAS: [&str; 2] = ["obs/agentview_rgb", "obs/eye_in_hand_rgb"];
 
-pub fn preset(name: &str) -> anyhow::Result<PolicyConfig> {
-    let cams = CAMERAS.iter().map(|s| s.to_string()).collect();
-    match name {
-        "cpu" => Ok(PolicyConfig::cpu(cams)),
-        "paper" => Ok(PolicyConfig::paper(cams)),
-        other => bail!("--preset `{other}`: expected `cpu` or `paper`"),
+/// The policy's sizes (`--preset`; the configuration records the name).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
+pub enum Preset {
+    /// Small enough to train on a CPU (the embedded default)
+    Cpu,
+    /// The paper's sizes
+    Paper,
+}
+
+impl Preset {
+    pub fn config(self) -> PolicyConfig {
+        let cams = CAMERAS.iter().map(|s| s.to_string()).collect();
+        match self {
+            Preset::Cpu => PolicyConfig::cpu(cams),
+            Preset::Paper => PolicyConfig::paper(cams),
+        }
     }
 }
 
@@ -60,7 +70,7 @@ pub fn pretrain(opts: &PretrainOptions, log: &dyn Fn(String)) -> anyhow::Result<
         bail!("{}: already exists (pass --overwrite to replace it)", opts.out.display());
     }
     let dev = &opts.device;
-    let mut cfg = preset(&opts.preset)?;
+    let mut cfg = opts.preset.config();
     cfg.min_std = opts.min_std;
     let work = tempfile::tempdir()?;
     let tokenizer_path: PathBuf;

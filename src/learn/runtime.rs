@@ -20,15 +20,15 @@ use anyhow::{bail, Context};
 use candle_core::{Device, Tensor};
 
 use super::checkpoint::{load_lifelong, load_pretrained, Loaded, PolicyMeta, LIFELONG_FORMAT, POLICY_JSON};
+use super::coefficients::inference_coefficients;
 use super::gmm::ActionChoice;
 use super::iscil::{context_width, Skills};
-use super::lifelong::inference_coefficients;
 use super::packnet::{masked_vars, PackNet, SlotWeights};
 use super::policy::{Inputs, SUBMODULES};
 use super::rng::SplitMix64;
 use super::tail::{copied_vars, TaskCopies};
 use crate::embed::preprocess::{Flip, Preprocess};
-use crate::embed::Encoder;
+use crate::embed::{Encoder, StoreDType};
 
 /// Inference settings.
 #[derive(Clone, Debug)]
@@ -108,7 +108,7 @@ impl PolicyRuntime {
                 encoder_sha256: String::new(),
                 image_size: pc.image_size,
                 image_convention: pc.image_convention.clone(),
-                cache_dtype: "f32".into(),
+                cache_dtype: StoreDType::F32,
                 slot: 0,
                 instructions: pc.tasks.clone(),
             };
@@ -185,7 +185,7 @@ impl PolicyRuntime {
             c.select(slot)?;
         }
         let (_, mut text) = self.encoder.embed_text(instruction)?;
-        if self.meta.cache_dtype == "f16" {
+        if self.meta.cache_dtype == StoreDType::F16 {
             round_f16(&mut text);
         }
         self.text = Some(text);
@@ -223,7 +223,7 @@ impl PolicyRuntime {
             Some(t) => t.flatten_all()?.to_vec1()?,
             None => Vec::new(),
         };
-        if self.meta.cache_dtype == "f16" {
+        if self.meta.cache_dtype == StoreDType::F16 {
             round_f16(&mut v);
             round_f16(&mut tap);
         }

@@ -14,6 +14,7 @@ use candle_nn::{AdamW, Optimizer, ParamsAdamW};
 use serde::{Deserialize, Serialize};
 
 use super::schedule::{clip_grad_norm, Schedule};
+use crate::results::GradStats;
 
 /// Optimiser settings (METHOD.md §5 defaults).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -29,30 +30,6 @@ pub struct OptimConfig {
 impl Default for OptimConfig {
     fn default() -> Self {
         OptimConfig { lr: 1e-4, weight_decay: 0.1, beta1: 0.9, beta2: 0.999, clip: 100.0, schedule: Schedule::cosine() }
-    }
-}
-
-/// Gradient norms (before clipping) of the steps of one epoch.
-#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
-pub struct GradStats {
-    pub steps: usize,
-    /// Mean and largest norm over the steps with a finite norm.
-    pub mean: f64,
-    pub max: f64,
-    /// Steps whose norm exceeded the clip (scaled down).
-    pub clipped: usize,
-    /// Steps skipped for a non-finite norm.
-    pub skipped: usize,
-}
-
-impl GradStats {
-    /// `grad norm mean 3.2 max 41.0, clipped 2/120 steps` (and the skipped steps, if any).
-    pub fn summary(&self) -> String {
-        let skipped = if self.skipped > 0 { format!(", {} skipped (not finite)", self.skipped) } else { String::new() };
-        format!(
-            "grad norm mean {:.3} max {:.3}, clipped {}/{} steps{skipped}",
-            self.mean, self.max, self.clipped, self.steps
-        )
     }
 }
 

@@ -23,6 +23,7 @@ use std::path::{Path, PathBuf};
 
 pub use results::{load_run, Params, Results, Run, Seconds, Selection, SelectionSource, Trajectory, FORMAT};
 
+use crate::learn::method::Method;
 use crate::metrics::Metrics;
 
 use plots::{human_bytes, human_seconds};
@@ -88,7 +89,7 @@ pub fn render(runs: &[Run], stages: Option<(&Path, &Seconds)>) -> (String, Vec<(
         if runs.len() == 1 { "" } else { "s" }
     );
 
-    let slugs: Vec<String> = runs.iter().enumerate().map(|(i, r)| slug(i, &r.results.method)).collect();
+    let slugs: Vec<String> = runs.iter().enumerate().map(|(i, r)| slug(i, r.results.method)).collect();
     let mut suites: Vec<&str> = Vec::new();
     for r in runs {
         if !suites.contains(&r.results.suite.as_str()) {
@@ -152,7 +153,7 @@ fn comparison_table(md: &mut String, runs: &[Run], members: &[usize]) {
             md,
             "| {} | {} | {tasks} | {fwt}{mark} | {nbt} | {auc}{mark} | {final_sr} | {} ({selection}) | {} | {} | {} | {} |",
             i + 1,
-            cell_text(&r.method),
+            cell_text(r.method.name()),
             r.report_episodes.map_or("—".into(), |e| e.to_string()),
             r.params.trainable.last().map_or("—".into(), u64::to_string),
             r.replay_bytes.as_ref().and_then(|b| b.last()).map_or("—".into(), |&b| human_bytes(b)),
@@ -178,24 +179,30 @@ fn comparison_table(md: &mut String, runs: &[Run], members: &[usize]) {
 
 /// What a reader of a method's numbers must know about it: which variant ran, whether it
 /// was given the task id at evaluation.
-fn method_note(method: &str) -> Option<&'static str> {
+fn method_note(method: Method) -> Option<&'static str> {
     match method {
-        "tail" => Some(
+        Method::Tail => Some(
             "TAIL with per-task LoRA sets in fusion, state encoder and head (the paper's TAIL, with full \
              per-task copies of them, is `tail-paper`); given the task id at evaluation",
         ),
-        "tail-paper" => Some(
+        Method::TailPaper => Some(
             "TAIL as the paper defines it (full per-task copies of fusion, state encoder and head); given \
              the task id at evaluation",
         ),
-        "packnet" => Some("given the task id at evaluation (task i runs with the weights of tasks ≤ i)"),
-        "iscil" => Some("not given the task id: each step's skill is the nearest K-means prototype's"),
-        "l2m" => Some(
+        Method::Packnet => Some("given the task id at evaluation (task i runs with the weights of tasks ≤ i)"),
+        Method::Iscil => Some("not given the task id: each step's skill is the nearest K-means prototype's"),
+        Method::L2m => Some(
             "not given the task id: each step's modulator (of a pool of 30, rank 8, in vision and temporal) \
              is the one whose key is most similar to the state-history query; the activation figure is \
              the share of a task's windows retrieving each modulator",
         ),
-        _ => None,
+        Method::Dmpel
+        | Method::SeqftFull
+        | Method::SeqftFrozen
+        | Method::SeqftLora
+        | Method::Er
+        | Method::Ewc
+        | Method::Multitask => None,
     }
 }
 
@@ -204,7 +211,7 @@ fn run_section(md: &mut String, files: &mut Vec<(PathBuf, String)>, index: usize
     let sel = &r.selection;
     let dir = PathBuf::from(slug);
     let link = |name: &str| format!("plots/{slug}/{name}");
-    let _ = writeln!(md, "## Run {}: {} on {}\n", index + 1, cell_text(&r.method), cell_text(&r.suite));
+    let _ = writeln!(md, "## Run {}: {} on {}\n", index + 1, cell_text(r.method.name()), cell_text(&r.suite));
     let _ = writeln!(md, "- results: `{}`", run.path.display());
     if run.is_partial() {
         let _ = writeln!(
@@ -216,7 +223,7 @@ fn run_section(md: &mut String, files: &mut Vec<(PathBuf, String)>, index: usize
     } else {
         let _ = writeln!(md, "- tasks: {}", r.tasks.len());
     }
-    if let Some(note) = method_note(&r.method) {
+    if let Some(note) = method_note(r.method) {
         let _ = writeln!(md, "- method: {note}");
     }
     let epochs: Vec<String> = sel.epochs.iter().map(u32::to_string).collect();
@@ -372,10 +379,8 @@ fn cell_text(s: &str) -> String {
 }
 
 /// `run-01-dmpel`: the run's folder under `plots/`.
-fn slug(index: usize, method: &str) -> String {
-    let clean: String =
-        method.chars().map(|c| if c.is_ascii_alphanumeric() || c == '-' || c == '_' { c } else { '_' }).collect();
-    format!("run-{:02}-{clean}", index + 1)
+fn slug(index: usize, method: Method) -> String {
+    format!("run-{:02}-{}", index + 1, method.name())
 }
 
 fn write_err(path: &Path) -> impl FnOnce(std::io::Error) -> ReportError + '_ {

@@ -11,6 +11,7 @@
 use std::path::{Path, PathBuf};
 
 use super::ReportError;
+use crate::learn::method::Method;
 use crate::metrics::{self, Entry, Metrics, MetricsError, SuccessData};
 use crate::results::JsonError;
 pub use crate::results::{Params, Results, Seconds, Selection, SelectionSource, Trajectory, FORMAT};
@@ -30,7 +31,7 @@ pub struct Run {
 
 impl Run {
     pub fn is_multitask(&self) -> bool {
-        self.results.method == "multitask"
+        self.results.method == Method::Multitask
     }
 
     pub fn is_partial(&self) -> bool {
@@ -64,7 +65,7 @@ pub fn load_run(path: &Path) -> Result<Run, ReportError> {
     let finished = check(&results).map_err(|(field, msg)| field_err(field, msg))?;
     let metrics = match (&results.matrix[..], &results.selection.success) {
         ([], _) => None,
-        (matrix, _) if results.method == "multitask" => Some(metrics::multitask(&matrix[0])),
+        (matrix, _) if results.method == Method::Multitask => Some(metrics::multitask(&matrix[0])),
         (matrix, Some(curves)) if results.selection.source == SelectionSource::ClosedLoop => {
             Some(metrics::lifelong(&SuccessData { curves: curves.clone(), matrix: matrix.to_vec() }))
         }
@@ -96,7 +97,7 @@ fn check(r: &Results) -> Checked<usize> {
     if r.task_ids.len() != kappa {
         return bad("task_ids", format!("{} ids for {kappa} tasks", r.task_ids.len()));
     }
-    let multitask = r.method == "multitask";
+    let multitask = r.method == Method::Multitask;
     // Finished tasks: every per-task array has one entry per finished task; `matrix` one
     // row per finished task when the run was evaluated in closed loop.
     let finished = if multitask {

@@ -1,0 +1,52 @@
+//! `dmpel-learn pretrain`: multitask behaviour cloning, encoders included.
+
+use std::path::PathBuf;
+
+use dmpel::learn::pretrain::{self, Preset, PretrainOptions};
+
+use super::{check_min_std, DataArgs, OptimArgs};
+use crate::log;
+
+#[derive(clap::Args)]
+pub struct Args {
+    #[command(flatten)]
+    data: DataArgs,
+    /// Policy sizes
+    #[arg(long, value_enum, default_value_t = Preset::Cpu)]
+    preset: Preset,
+    /// Start the encoders from a CLIP folder (HF layout); default: from scratch
+    #[arg(long)]
+    clip_weights: Option<PathBuf>,
+    #[arg(long, default_value_t = 20)]
+    epochs: usize,
+    /// Floor added to the GMM's softplus std (the release: 1e-4). The default 0.05 keeps
+    /// near-delta modes on the gripper and rotations from winning the loss (with 1e-4 the
+    /// likeliest mode ignores the inputs; measured in tools/sim/README.md, "Learning")
+    #[arg(long, default_value_t = dmpel::learn::gmm::DEFAULT_MIN_STD)]
+    min_std: f64,
+    #[command(flatten)]
+    optim: OptimArgs,
+    /// Output checkpoint folder
+    #[arg(short, long)]
+    out: PathBuf,
+    #[arg(long)]
+    overwrite: bool,
+}
+
+pub fn run(a: Args) -> anyhow::Result<PathBuf> {
+    check_min_std(a.min_std)?;
+    let opts = PretrainOptions {
+        manifest: a.data.manifest(false)?,
+        preset: a.preset,
+        clip: a.clip_weights,
+        epochs: a.epochs,
+        batch: a.optim.batch,
+        optim: a.optim.config(),
+        seed: a.optim.seed,
+        min_std: a.min_std,
+        out: a.out,
+        overwrite: a.overwrite,
+        device: candle_core::Device::Cpu,
+    };
+    pretrain::pretrain(&opts, &log)
+}

@@ -1,0 +1,168 @@
+//! DMPEL after a task's epochs (METHOD.md §5): the task's replay samples and expert
+//! activations under the KEPT router, coefficient replay of every task's samples so far
+//! on the router, and pruning of experts whose accumulated coefficient is at most ξ.
+
+use anyhow::Context;
+use candle_core::{Device, Var};
+
+use super::activation::Activation;
+use super::config::LifelongConfig;
+use super::experts::set_experts;
+use super::rundir::{prune_events, read_replay, read_state, PruneEvent, TaskState};
+use super::Ctx;
+use crate::learn::checkpoint::{Loaded, PolicyMeta};
+use crate::learn::data::{cache_batch, shuffle, Sample, TaskData};
+use crate::learn::policy::SUBMODULES;
+use crate::learn::replay::ReplayBuffer;
+use crate::learn::rng::SplitMix64;
+use crate::learn::router::Router;
+use crate::learn::train::Trainer;
+
+/// The kept router's clean coefficients (no dropout) over the task's training windows:
+/// each window's into `activation`, a `replay_ratio` share of (input, coefficients)
+/// pairs into the task's replay buffer.
+#[allow(clippy::too_many_arguments)]
+pub fn collect(
+    cfg: &LifelongConfig,
+    st: &Loaded,
+    train: &[Sample],
+    refs: &[&TaskData],
+    slots: &[usize],
+    slot: usize,
+    seed: u64,
+    activation: &mut Activation,
+    dev: &Device,
+) -> anyhow::Result<ReplayBuffer> {
+    let sizes = st.policy.experts_per_group();
+    let mut replay_rng = SplitMix64::new(seed ^ 0x0052_4550);
+    let mut new_replay = ReplayBuffer::new(SUBMODULES.len(), st.policy.cfg.router_input());
+    let router = st.router.as_ref().context("router")?;
+    for chunk in train.chunks(cfg.batch) {
+        let b = cache_batch(refs, chunk, slots, &st.policy.cfg, dev)?;
+        let clean = router.forward(&b.router_input, None)?; // (B, M·D), top-k
+        let r: Vec<Vec<f32>> = b.router_input.to_vec2()?;
+        let cv: Vec<Vec<f32>> = clean.to_vec2()?;
+        for (ri, ci) in r.iter().zip(&cv) {
+            activation.add_coefficients(ci);
+            if replay_rng.uniform() < cfg.replay_ratio {
+                new_replay.push_sized(slot as u32, ri, ci, &sizes)?;
+            }
+        }
+    }
+    Ok(new_replay)
+}
+
+/// Coefficient replay on the router over every finished task's samples (today's expert
+/// numbering) and this task's `new` ones. Returns the buffer's payload bytes.
+pub fn replay(
+    ctx: &Ctx,
+    st: &mut Loaded,
+    new: &ReplayBuffer,
+    sizes: &[usize],
+    slot: usize,
+    seed: u64,
+    ts: &mut TaskState,
+) -> anyhow::Result<usize> {
+    let events = prune_events(ctx.run, slot)?;
+    let mut buffer = ReplayBuffer::new(SUBMODULES.len(), st.policy.cfg.router_input());
+    for k in 0..slot {
+        buffer.extend(read_replay(ctx.run, k, &events)?)?;
+    }
+    ts.replay_samples = new.len();
+    buffer.extend(new.clone())?;
+    let replay_bytes = buffer.payload_bytes();
+    let router = st.router.as_mut().context("router")?;
+    ts.replay_loss = coefficient_replay(router, &buffer, sizes, ctx.cfg, seed, &ctx.dev)?;
+    (ctx.log)(format!(
+        "  coefficient replay: {} samples ({} bytes), loss {:.5} -> {:.5}",
+        buffer.len(),
+        replay_bytes,
+        ts.replay_loss.first().copied().unwrap_or(0.0),
+        ts.replay_loss.last().copied().unwrap_or(0.0)
+    ));
+    Ok(replay_bytes)
+}
+
+/// Coefficient replay: `epochs` passes over the buffer, ½‖R(r) − c_old‖² (summed over
+/// coefficients, mean over the batch), router only. Returns the mean loss per epoch.
+fn coefficient_replay(
+    router: &mut Router,
+    buffer: &ReplayBuffer,
+    sizes: &[usize],
+    cfg: &LifelongConfig,
+    seed: u64,
+    dev: &Device,
+) -> anyhow::Result<Vec<f64>> {
+    if buffer.is_empty() || cfg.replay_epochs == 0 {
+        return Ok(Vec::new());
+    }
+    let vars: Vec<Var> = router.named_vars().into_iter().map(|(_, v)| v).collect();
+    let per_epoch = buffer.len().div_ceil(cfg.batch);
+    let mut trainer = Trainer::new(vars, cfg.optim.clone(), per_epoch * cfg.replay_epochs)?;
+    let mut order: Vec<usize> = (0..buffer.len()).collect();
+    let mut rng = SplitMix64::new(seed ^ 0x0043_5250);
+    let mut losses = Vec::new();
+    for _ in 0..cfg.replay_epochs {
+        shuffle(&mut order, &mut rng);
+        let mut sum = 0.0;
+        for chunk in order.chunks(cfg.batch) {
+            let (r, c) = buffer.batch_sized(chunk, sizes, dev)?;
+            let pred = router.forward(&r, None)?;
+            let loss = ((pred - c)?.sqr()?.sum(1)?.mean_all()? * 0.5)?;
+            sum += loss.to_scalar::<f32>()? as f64;
+            trainer.step(&loss)?;
+        }
+        losses.push(sum / per_epoch as f64);
+    }
+    Ok(losses)
+}
+
+/// Pruning (METHOD.md §5.5), every `prune_every` tasks when a threshold ξ is set: the
+/// experts of a sub-module whose activations summed over the tasks since the last
+/// pruning are at most ξ leave every layer, the router and this task's replay samples
+/// (the most used one of a sub-module stays). Recorded in `ts.pruned`.
+pub fn prune(
+    ctx: &Ctx,
+    st: &mut Loaded,
+    meta: &mut PolicyMeta,
+    new: &mut ReplayBuffer,
+    sizes: &[usize],
+    slot: usize,
+    ts: &mut TaskState,
+) -> anyhow::Result<()> {
+    let cfg = ctx.cfg;
+    let Some(xi) = cfg.prune_threshold else { return Ok(()) };
+    if !(slot + 1).is_multiple_of(cfg.prune_every.max(1)) {
+        return Ok(());
+    }
+    let since = prune_events(ctx.run, slot)?.last().map(|e| e.after_task + 1).unwrap_or(0);
+    let mut rows: Vec<Vec<Vec<f64>>> = Vec::new();
+    for k in since..slot {
+        rows.push(read_state(ctx.run, k)?.activation);
+    }
+    rows.push(ts.activation.clone());
+    for g in 0..SUBMODULES.len() {
+        let acc: Vec<f64> = (0..sizes[g])
+            .map(|j| rows.iter().map(|r| r.get(g).and_then(|v| v.get(j)).copied().unwrap_or(0.0)).sum())
+            .collect();
+        let mut removed: Vec<usize> = (0..sizes[g]).filter(|&j| acc[j] <= xi).collect();
+        if removed.len() == sizes[g] {
+            // keep the most used expert of a sub-module
+            let best = (0..sizes[g]).max_by(|&a, &b| acc[a].total_cmp(&acc[b])).unwrap_or(0);
+            removed.retain(|&j| j != best);
+        }
+        if removed.is_empty() {
+            continue;
+        }
+        st.policy.remove_experts(g, &removed)?;
+        st.router.as_mut().context("router")?.prune(g, &removed)?;
+        new.remove_experts(g, &removed)?;
+        (ctx.log)(format!(
+            "  pruned {} experts {removed:?} (accumulated coefficients {acc:.3?} ≤ ξ = {xi})",
+            SUBMODULES[g]
+        ));
+        ts.pruned.push(PruneEvent { after_task: slot, group: g, removed });
+    }
+    set_experts(meta, &st.policy);
+    Ok(())
+}
