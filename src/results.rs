@@ -32,6 +32,7 @@ pub const EVAL_FORMAT: &str = "dmpel.eval";
 pub struct Results {
     pub format: String,
     /// `dmpel`, `seqft-full`, `seqft-frozen`, `seqft-lora`, `er`, `ewc`, `tail`, `tail-paper`, `packnet`, `iscil`, `l2m`, `multitask`
+    /// (a closed set: another name is an error naming the file and field)
     pub method: Method,
     pub suite: String,
     /// κ task names in learning order (every task of the run, finished or not).

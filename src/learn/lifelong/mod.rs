@@ -1,6 +1,6 @@
 //! `dmpel-learn lifelong`: tasks one at a time from a pretrained policy, with DMPEL
 //! (METHOD.md §3–§5) or a baseline (§8), all on the same policy code. They differ only
-//! where the method differs:
+//! where the method differs (the coefficients' rules: [`crate::learn::coefficients::Rule`]):
 //!
 //! | method | trained per task | coefficients |
 //! |---|---|---|
@@ -21,21 +21,8 @@
 //! random draw of task K comes from generators seeded by (seed, K), so a resumed run
 //! ends where an uninterrupted one does.
 //!
-//! | file | job |
-//! |---|---|
-//! | this one | the task loop ([`run`]): run directory, caches, the pretrained policy, one task after another, `results.json` after each |
-//! | [`config`] | [`LifelongConfig`] and its defaults (the command line's too), [`Selection`], [`RouterGrowth`], [`EvalConfig`] |
-//! | [`rundir`] | `run.json`, task folders, `state.json`, `last`, resuming, the pruning log, stored replay samples |
-//! | [`caches`] | the encoders and every task's embedding cache checked against them |
-//! | [`task`] | one task: experts, data, epochs, the kept epoch's steps, the task folder, the report evaluation |
-//! | [`experts`] | what a method trains at a task: new experts, DMPEL's router, trainable vars, parameter counts |
-//! | [`select`] | the epoch selector shared with multitask: when to score, the earliest best, the reload |
-//! | [`dmpel`] | DMPEL's replay samples under the kept router, coefficient replay, pruning |
-//! | [`baselines`] | ER's memory, IsCiL's prototypes, tail-paper's copies, L2M's retrieval counts, PackNet's pruning and retraining |
-//! | [`activation`] | per-expert activation on a task's windows |
-//! | [`multitask`] | all tasks at once (the upper bound) |
-//! | [`evaluator`] | the closed-loop evaluator subprocess and its typed report |
-//! | [`results`] | `results.json` as [`crate::results::Results`] |
+//! This file holds the task loop ([`run`]); ARCHITECTURE.md's learner table says what
+//! each other file of the folder does.
 
 mod activation;
 mod baselines;

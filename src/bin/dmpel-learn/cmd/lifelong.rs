@@ -96,11 +96,16 @@ impl SimArgs {
     }
 }
 
+/// The parsed method settings with the optimiser flags they share with `pretrain`.
+fn with_optim(mut c: LifelongConfig, optim: &OptimArgs) -> LifelongConfig {
+    c.batch = optim.batch;
+    c.optim = optim.config();
+    c.seed = optim.seed;
+    c
+}
+
 pub fn run(a: Args) -> anyhow::Result<PathBuf> {
-    let mut c = a.config;
-    c.batch = a.optim.batch;
-    c.optim = a.optim.config();
-    c.seed = a.optim.seed;
+    let mut c = with_optim(a.config, &a.optim);
     if !(0.0..=1.0).contains(&c.packnet_keep) {
         return Err(UsageError(format!("--packnet-keep {}: must be a share in [0, 1]", c.packnet_keep)).into());
     }
@@ -158,12 +163,39 @@ mod tests {
     #[test]
     fn defaults_are_the_config_defaults() {
         let cli = Cli::try_parse_from(["lifelong", "--pretrained", "p", "-o", "out"]).unwrap();
-        let mut parsed = cli.args.config;
-        parsed.batch = cli.args.optim.batch;
-        parsed.optim = cli.args.optim.config();
-        parsed.seed = cli.args.optim.seed;
+        let parsed = super::with_optim(cli.args.config, &cli.args.optim);
         let want = serde_json::to_value(LifelongConfig::new(Method::Dmpel)).unwrap();
         assert_eq!(serde_json::to_value(&parsed).unwrap(), want);
         assert_eq!(cli.args.sim.sim_workers, dmpel::learn::lifelong::EvalConfig::DEFAULT_WORKERS);
+    }
+
+    #[test]
+    fn flags_set_their_fields() {
+        use dmpel::learn::policy::RouterWindow;
+        use dmpel::learn::schedule::Schedule;
+        let args = [
+            "lifelong",
+            "--pretrained",
+            "p",
+            "-o",
+            "out",
+            "--method",
+            "tail-paper",
+            "--top-k",
+            "5",
+            "--prune-threshold",
+            "0.01",
+            "--router-window",
+            "first",
+            "--batch",
+            "8",
+            "--schedule",
+            "one-cycle",
+        ];
+        let cli = Cli::try_parse_from(args).unwrap();
+        let c = super::with_optim(cli.args.config, &cli.args.optim);
+        assert_eq!((c.method, c.top_k, c.prune_threshold, c.batch), (Method::TailPaper, 5, Some(0.01), 8));
+        assert_eq!((c.router_window, c.optim.schedule), (Some(RouterWindow::First), Schedule::one_cycle()));
+        assert!(Cli::try_parse_from(["lifelong", "--pretrained", "p", "-o", "out", "--er-batch", "4"]).is_err());
     }
 }
