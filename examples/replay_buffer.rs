@@ -14,8 +14,8 @@
 use anyhow::Context;
 use candle_core::{DType, Device};
 use dmpel::learn::replay::ReplayBuffer;
-use dmpel::learn::rng::SplitMix64;
 use dmpel::learn::router::top_k_per_group;
+use dmpel::rng::SplitMix64;
 
 const GROUPS: usize = 6;
 const INPUT: usize = 37;

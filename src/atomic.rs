@@ -98,8 +98,9 @@ pub fn temp_dir(dir: &Path, prefix: &str, suffix: &str) -> io::Result<TempDir> {
     Ok(TempDir { dir: tmp, lock: lock_file })
 }
 
-/// Writes `bytes` to `path` through a locked temporary in its folder.
-pub fn write(path: &Path, bytes: &[u8]) -> io::Result<()> {
+/// Writes `bytes` to `path` through a locked temporary in its folder: the one atomic
+/// write of a whole file held in memory.
+pub fn write_atomic(path: &Path, bytes: &[u8]) -> io::Result<()> {
     use std::io::Write;
     let dir = parent_dir(path);
     let name = path.file_name().and_then(|n| n.to_str()).unwrap_or("out");
@@ -180,7 +181,7 @@ mod tests {
     fn outputs_get_the_ordinary_mode() {
         let d = tempfile::tempdir().unwrap();
         let out = d.path().join("a.json");
-        write(&out, b"{}").unwrap();
+        write_atomic(&out, b"{}").unwrap();
         assert_eq!(mode(&out), 0o666 & !umask());
         let t = temp_dir(d.path(), ".x.", ".tmp").unwrap();
         let private = t.path().join("w.safetensors");

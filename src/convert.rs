@@ -1,16 +1,14 @@
 //! Source files → prepared MCAP files, one file at a time.
 
 use std::collections::BTreeMap;
-use std::fs::File;
-use std::io::{BufWriter, Read, Write};
+use std::io::{BufWriter, Write};
 use std::path::{Path, PathBuf};
-
-use sha2::{Digest, Sha256};
 
 use crate::format::attrs::{Attr, AttrMap};
 use crate::format::meta;
 use crate::format::reader::PreparedFile;
 use crate::format::writer::{PreparedWriter, WriteError, WriterOptions};
+use crate::hash::sha256_file;
 use crate::lerobot::{self, LeRobotError, LeRobotVersion, MapRule};
 use crate::libero::{self, LiberoError};
 
@@ -111,21 +109,6 @@ pub enum ConvertError {
 pub fn output_name(input: &Path) -> String {
     let stem = input.file_stem().and_then(|s| s.to_str()).unwrap_or("task");
     format!("{stem}.mcap")
-}
-
-/// SHA-256 of a file, hex.
-pub fn sha256_file(path: &Path) -> Result<String, std::io::Error> {
-    let mut f = File::open(path)?;
-    let mut h = Sha256::new();
-    let mut buf = vec![0u8; 1 << 20];
-    loop {
-        let n = f.read(&mut buf)?;
-        if n == 0 {
-            break;
-        }
-        h.update(&buf[..n]);
-    }
-    Ok(format!("{:x}", h.finalize()))
 }
 
 fn attrs_record(map: &AttrMap) -> BTreeMap<String, String> {

@@ -174,8 +174,8 @@ fn caches_every_frame_with_metadata_and_skips_valid_caches() {
     ] {
         assert_eq!(r.get(k).map(String::as_str), Some(v), "{k}");
     }
-    assert_eq!(r["source_sha256"], dmpel::convert::sha256_file(&p).unwrap());
-    assert_eq!(r["weights_sha256"], dmpel::convert::sha256_file(&weights.join("model.safetensors")).unwrap());
+    assert_eq!(r["source_sha256"], dmpel::hash::sha256_file(&p).unwrap());
+    assert_eq!(r["weights_sha256"], dmpel::hash::sha256_file(&weights.join("model.safetensors")).unwrap());
     let tokens: Vec<u32> = serde_json::from_str(&r["instruction_tokens"]).unwrap();
     assert_eq!((tokens.len(), tokens[0], tokens[24]), (25, 512, 513));
     // different frames give different embeddings
@@ -380,7 +380,7 @@ fn weights_are_found_in_the_hugging_face_cache() {
     assert!(o.status.success(), "{}", stderr(&o));
     let f = CacheFile::open(cache_path(&p)).unwrap();
     let w = repo.join("snapshots").join("0123abcd").join("model.safetensors");
-    assert_eq!(f.record()["weights_sha256"], dmpel::convert::sha256_file(&w).unwrap());
+    assert_eq!(f.record()["weights_sha256"], dmpel::hash::sha256_file(&w).unwrap());
 }
 
 /// A LeRobot dataset (v3.0, AV1) converted with the LIBERO mapping caches like a LIBERO

@@ -12,10 +12,10 @@ use dmpel::learn::film::Film;
 use dmpel::learn::frozen::frozen_linear;
 use dmpel::learn::gmm::{gmm_nll, mode_mean, RELEASE_MIN_STD};
 use dmpel::learn::lora::LoraLinear;
-use dmpel::learn::ops::{gelu, layer_norm, softmax_last_dim, softplus};
-use dmpel::learn::rng::SplitMix64;
 use dmpel::learn::router::{pad_coefficients, top_k_per_group, Router, RouterConfig};
 use dmpel::learn::{LearnError, Result};
+use dmpel::ops::{gelu, layer_norm, softmax_last_dim, softplus};
+use dmpel::rng::SplitMix64;
 
 const EPS: f64 = 1e-5;
 const TOL: f64 = 1e-4;

@@ -230,7 +230,7 @@ impl CacheFile {
 /// Opens `cache` and checks that it was computed from `prepared` (same SHA-256) by the
 /// encoder `identity`. A cache that fails is stale and must not be used.
 pub fn check_cache(prepared: &Path, cache: &Path, identity: &EncoderIdentity) -> Result<CacheFile, CacheError> {
-    let sha = crate::convert::sha256_file(prepared).map_err(|e| CacheError::Read(prepared.into(), e))?;
+    let sha = crate::hash::sha256_file(prepared).map_err(|e| CacheError::Read(prepared.into(), e))?;
     check_cache_sha(prepared, &sha, cache, identity)
 }
 
@@ -271,7 +271,7 @@ pub fn cache_file(
     let file = PreparedFile::open(prepared)?;
     let identity = encoder.identity(opts.image_size, opts.tap_block, opts.dtype);
     let output = out_dir.join(cache_name(prepared));
-    let sha = crate::convert::sha256_file(prepared).map_err(|e| CacheError::Read(prepared.into(), e))?;
+    let sha = crate::hash::sha256_file(prepared).map_err(|e| CacheError::Read(prepared.into(), e))?;
     let cameras: Vec<KeySpec> = file.keys().iter().filter(|k| k.message_kind().is_camera()).cloned().collect();
     let frames_total: usize = file.episodes().iter().map(|e| e.num_steps).sum::<usize>() * cameras.len();
     if output.exists() {

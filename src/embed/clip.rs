@@ -14,6 +14,8 @@ use candle_core::{DType, Device, IndexOp, Module, Tensor};
 use candle_nn::{linear, linear_no_bias, Linear, VarBuilder};
 use serde::{Deserialize, Serialize};
 
+use crate::rng::SplitMix64;
+
 /// Sizes of the image tower (HF `vision_config`). Defaults: ViT-B/16.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(default)]
@@ -151,13 +153,6 @@ fn activation(name: &str, x: &Tensor) -> candle_core::Result<Tensor> {
     }
 }
 
-fn lerr(e: crate::learn::LearnError) -> candle_core::Error {
-    match e {
-        crate::learn::LearnError::Candle(e) => e,
-        other => candle_core::Error::Msg(other.to_string()),
-    }
-}
-
 /// Layer norm with HF's `weight`/`bias`. Inference uses candle's fused kernel; with
 /// `differentiable` (pretraining the towers) the op-by-op form, since the fused one has
 /// no backward pass.
@@ -179,7 +174,7 @@ impl Norm {
 
     fn forward(&self, x: &Tensor, differentiable: bool) -> candle_core::Result<Tensor> {
         if differentiable {
-            crate::learn::ops::layer_norm(x, &self.weight, &self.bias, self.eps).map_err(lerr)
+            crate::ops::layer_norm(x, &self.weight, &self.bias, self.eps)
         } else {
             candle_nn::ops::layer_norm(&x.contiguous()?, &self.weight, &self.bias, self.eps as f32)
         }
@@ -219,7 +214,7 @@ impl Attention {
             scores = scores.broadcast_add(m)?;
         }
         let p = if differentiable {
-            crate::learn::ops::softmax_last_dim(&scores).map_err(lerr)?
+            crate::ops::softmax_last_dim(&scores)?
         } else {
             candle_nn::ops::softmax_last_dim(&scores)?
         };
@@ -521,37 +516,17 @@ pub fn random_weights(
     let data = vm.data().lock().map_err(|_| candle_core::Error::Msg("weights lock poisoned".into()))?;
     let mut names: Vec<&String> = data.keys().collect();
     names.sort();
-    let mut rng = Splitmix(seed);
+    let mut rng = SplitMix64::new(seed);
     let mut out = std::collections::HashMap::new();
     for name in names {
         let shape = data[name].shape().clone();
         let n = shape.elem_count();
         let is_scale = name.ends_with(".weight")
             && (name.contains("layer_norm") || name.contains("layrnorm") || name.contains("layernorm"));
-        let vals: Vec<f32> = (0..n).map(|_| if is_scale { 1.0 } else { 0.0 } + 0.02 * rng.normal()).collect();
+        let vals: Vec<f32> = (0..n).map(|_| if is_scale { 1.0 } else { 0.0 } + 0.02 * rng.normal_f32()).collect();
         out.insert(name.clone(), Tensor::from_vec(vals, shape, dev)?);
     }
     Ok(out)
-}
-
-/// splitmix64 with Box–Muller normals: seeded, no extra dependency.
-struct Splitmix(u64);
-
-impl Splitmix {
-    fn next(&mut self) -> u64 {
-        self.0 = self.0.wrapping_add(0x9E37_79B9_7F4A_7C15);
-        let mut z = self.0;
-        z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-        z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-        z ^ (z >> 31)
-    }
-    fn uniform(&mut self) -> f32 {
-        ((self.next() >> 40) as f32 + 0.5) / (1u64 << 24) as f32
-    }
-    fn normal(&mut self) -> f32 {
-        let (u, v) = (self.uniform(), self.uniform());
-        (-2.0 * u.ln()).sqrt() * (2.0 * std::f32::consts::PI * v).cos()
-    }
 }
 
 #[cfg(test)]

@@ -234,9 +234,9 @@ impl Encoder {
     pub fn load(files: &EncoderFiles, device: &Device) -> Result<Encoder, EmbedError> {
         let werr = |msg: String| EmbedError::Weights { path: files.weights.clone(), msg };
         let weights_sha256 =
-            crate::convert::sha256_file(&files.weights).map_err(|e| EmbedError::Read(files.weights.clone(), e))?;
+            crate::hash::sha256_file(&files.weights).map_err(|e| EmbedError::Read(files.weights.clone(), e))?;
         let tokenizer_sha256 =
-            crate::convert::sha256_file(&files.tokenizer).map_err(|e| EmbedError::Read(files.tokenizer.clone(), e))?;
+            crate::hash::sha256_file(&files.tokenizer).map_err(|e| EmbedError::Read(files.tokenizer.clone(), e))?;
         let tensors = candle_core::safetensors::load(&files.weights, device).map_err(|e| werr(e.to_string()))?;
         let vb = VarBuilder::from_tensors(tensors, DType::F32, device);
         let vb = match files.source.prefix() {

@@ -1,7 +1,7 @@
 //! Block-causal multi-head self-attention over (B, T·N, D) tokens, N tokens per step: a
 //! token sees every token of its own step and of earlier steps. q and v are LoRA-mixture
 //! layers (the temporal transformer's experts); k and out are plain linear layers. The
-//! softmax is [`super::ops::softmax_last_dim`] (differentiable).
+//! softmax is [`crate::ops::softmax_last_dim`] (differentiable).
 
 use candle_core::{DType, Device, Tensor};
 use candle_nn::VarBuilder;
@@ -9,8 +9,8 @@ use candle_nn::VarBuilder;
 use super::frozen::Lin;
 
 use super::lora::{LoraConfig, LoraLinear};
-use super::ops::softmax_last_dim;
 use super::{shape_err, Result};
+use crate::ops::softmax_last_dim;
 
 #[derive(Clone, Debug)]
 pub struct BlockCausalAttention {

@@ -14,9 +14,9 @@ use serde::{Deserialize, Serialize};
 
 use super::normalize::InputNorm;
 use super::policy::{Inputs, PolicyConfig};
-use super::rng::SplitMix64;
 use crate::embed::cache::{embed_topic, tap_topic, CacheFile, INSTRUCTION_TOPIC};
 use crate::format::reader::PreparedFile;
+use crate::rng::SplitMix64;
 
 pub const ACTIONS: &str = "actions";
 pub const JOINT: &str = "obs/joint_states";

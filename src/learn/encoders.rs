@@ -146,9 +146,7 @@ pub fn write_wordpiece_tokenizer(texts: &[String], path: &Path) -> anyhow::Resul
         "model": {"type": "WordPiece", "unk_token": "<|unk|>", "continuing_subword_prefix": "##",
                   "max_input_chars_per_word": 100, "vocab": vocab}
     });
-    let tmp = path.with_extension("json.tmp");
-    std::fs::write(&tmp, serde_json::to_string_pretty(&json)?)?;
-    std::fs::rename(&tmp, path)?;
+    crate::atomic::write_atomic(path, serde_json::to_string_pretty(&json)?.as_bytes())?;
     // it must load as a CLIP tokenizer of our fixed length
     ClipTokenizer::from_file(path, TEXT_TOKENS)?;
     Ok(eot + 1)

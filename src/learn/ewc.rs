@@ -186,7 +186,7 @@ impl Ewc {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::learn::rng::SplitMix64;
+    use crate::rng::SplitMix64;
     use candle_core::DType;
 
     fn var(v: &[f64], shape: &[usize]) -> Var {

@@ -6,8 +6,8 @@ use candle_core::Tensor;
 use candle_nn::VarBuilder;
 
 use super::lora::{LoraConfig, LoraLinear};
-use super::ops::gelu;
 use super::{shape_err, Result};
+use crate::ops::gelu;
 
 #[derive(Clone, Debug)]
 pub struct Film {

@@ -9,9 +9,9 @@
 use candle_core::{DType, Tensor, D};
 use serde::{Deserialize, Serialize};
 
-use super::ops::{log_sum_exp_keepdim, softplus};
-use super::rng::SplitMix64;
 use super::{shape_err, Result};
+use crate::ops::{log_sum_exp_keepdim, softplus};
+use crate::rng::SplitMix64;
 
 /// The release's floor added to softplus(scale): what a checkpoint that records no
 /// `min_std` was trained with.

@@ -25,8 +25,8 @@ use candle_core::{DType, Device, Tensor};
 use faer::{Accum, Mat, Par};
 
 use super::policy::PolicyConfig;
-use super::rng::SplitMix64;
 use super::{shape_err, LearnError, Result};
+use crate::rng::SplitMix64;
 
 /// Prototypes per skill (the paper: 20 bases).
 pub const BASES: usize = 20;

@@ -33,8 +33,8 @@ use candle_core::{DType, Device, Tensor, Var};
 use serde::{Deserialize, Serialize};
 
 use super::policy::{Inputs, Policy, PolicyConfig, SUBMODULES, TEMPORAL, VISION};
-use super::rng::SplitMix64;
 use super::{shape_err, Result};
+use crate::rng::SplitMix64;
 
 /// Modulators in the pool (the paper: 30).
 pub const POOL: usize = 30;

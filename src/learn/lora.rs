@@ -13,8 +13,8 @@ use candle_core::{DType, Device, Tensor, Var};
 use candle_nn::VarBuilder;
 
 use super::frozen::frozen_linear;
-use super::rng::SplitMix64;
 use super::{shape_err, LearnError, Result};
+use crate::rng::SplitMix64;
 
 /// LoRA scaling numerator (the paper's and release's alpha).
 pub const LORA_ALPHA: f64 = 16.0;

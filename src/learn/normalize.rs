@@ -379,10 +379,10 @@ mod tests {
         let vb = candle_nn::VarBuilder::from_varmap(&vm, candle_core::DType::F32, &dev);
         let raw_policy = Policy::new(cfg.clone(), vb.clone()).expect("policy");
         init_vars(&vm, 5).expect("init");
-        let mut rng = super::super::rng::SplitMix64::new(9);
+        let mut rng = crate::rng::SplitMix64::new(9);
         let (b, t) = (3, 4);
         let mut emb = |shape: &[usize], off: f64, sd: f64| {
-            rng.normal_tensor(shape, candle_core::DType::F32, &dev).and_then(|x| Ok(x.affine(sd, off)?)).expect("x")
+            rng.normal_tensor(shape, candle_core::DType::F32, &dev).and_then(|x| x.affine(sd, off)).expect("x")
         };
         let x = Inputs {
             images: vec![emb(&[b, t, cfg.image_dim], 0.77, 0.005), emb(&[b, t, cfg.image_dim], -0.3, 0.01)],
@@ -421,11 +421,10 @@ mod tests {
     #[test]
     fn folding_keeps_the_layer_on_raw_inputs() {
         let dev = Device::Cpu;
-        let mut rng = super::super::rng::SplitMix64::new(3);
+        let mut rng = crate::rng::SplitMix64::new(3);
         let w = rng.normal_tensor((4, 3), candle_core::DType::F32, &dev).expect("w");
         let b = rng.normal_tensor(4, candle_core::DType::F32, &dev).expect("b");
-        let x =
-            rng.normal_tensor((5, 3), candle_core::DType::F32, &dev).and_then(|x| Ok(x.affine(0.01, 0.7)?)).expect("x");
+        let x = rng.normal_tensor((5, 3), candle_core::DType::F32, &dev).and_then(|x| x.affine(0.01, 0.7)).expect("x");
         let (shift, scale) = (vec![0.7f32, 0.69, 0.71], vec![0.01f32, 0.02, 0.005]);
         let (w2, b2) = fold_into_linear(&w, &b, &shift, &scale).expect("fold");
         let raw = x.matmul(&w.t().expect("t")).and_then(|y| y.broadcast_add(&b)).expect("raw");

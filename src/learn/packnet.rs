@@ -212,9 +212,7 @@ impl PackNet {
         }
         let dir = path.parent().filter(|p| !p.as_os_str().is_empty()).unwrap_or(Path::new("."));
         std::fs::create_dir_all(dir).map_err(|e| ferr(format!("cannot create {}: {e}", dir.display())))?;
-        let tmp = path.with_extension("bin.tmp");
-        std::fs::write(&tmp, &out).map_err(|e| ferr(format!("cannot write: {e}")))?;
-        std::fs::rename(&tmp, path).map_err(|e| ferr(format!("cannot rename into place: {e}")))?;
+        crate::atomic::write_atomic(path, &out).map_err(|e| ferr(format!("cannot write: {e}")))?;
         Ok(())
     }
 

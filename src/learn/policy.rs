@@ -31,11 +31,11 @@ use super::frozen::Lin;
 use super::gmm::{choose_action, gmm_nll, ActionChoice, DEFAULT_MIN_STD, RELEASE_MIN_STD};
 use super::lora::{LoraConfig, LoraLinear};
 use super::normalize::{InputNorm, InputStats};
-use super::ops::{gelu, layer_norm};
-use super::rng::SplitMix64;
 use super::tap::TapBlocks;
 use super::{shape_err, Result};
 use crate::embed::clip::ClipConfig;
+use crate::ops::{gelu, layer_norm};
+use crate::rng::SplitMix64;
 
 /// The sub-modules, in coefficient-group order.
 pub const SUBMODULES: [&str; 6] = ["vision", "text", "state", "fusion", "temporal", "head"];
@@ -635,7 +635,7 @@ impl Policy {
 
 fn drop(x: &Tensor, p: f64, rng: Option<&mut SplitMix64>) -> Result<Tensor> {
     match rng {
-        Some(rng) => rng.dropout(x, p),
+        Some(rng) => Ok(rng.dropout(x, p)?),
         None => Ok(x.clone()),
     }
 }

@@ -22,11 +22,11 @@ use super::data::{frame_batch, run_anchors, shuffle, Manifest, Source, TaskData}
 use super::encoders::{write_wordpiece_tokenizer, Encoders};
 use super::normalize::{fold_embedding_stats, image_key, InputStats, RunningStats, GRIPPER_KEY, JOINT_KEY, TEXT_KEY};
 use super::policy::{init_vars, Inputs, Policy, PolicyConfig};
-use super::rng::SplitMix64;
 use super::train::{OptimConfig, Trainer};
 use crate::embed::clip::{ClipText, ClipVision};
 use crate::embed::preprocess::ImageSize;
 use crate::embed::tokenizer::{ClipTokenizer, TEXT_TOKENS};
+use crate::rng::SplitMix64;
 
 pub struct PretrainOptions {
     pub manifest: Manifest,

@@ -12,7 +12,7 @@
 //! The training R² comes from the normal equations; R² is 1 − SSE/SST about the
 //! held-out mean (`null` for a dimension that is constant there).
 
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 
 use anyhow::{bail, Context};
 use faer::prelude::*;
@@ -385,26 +385,18 @@ pub fn probe(opts: &ProbeOptions) -> anyhow::Result<ProbeReport> {
         test: test_size,
         targets,
     };
-    write_json_atomic(&opts.out, &serde_json::to_string_pretty(&report)?)?;
-    Ok(report)
-}
-
-/// Writes `text` to a temporary file beside `path` (mode as `std::fs::write` gives,
-/// the umask's), then renames it into place.
-fn write_json_atomic(path: &Path, text: &str) -> anyhow::Result<()> {
-    let dir = path.parent().filter(|p| !p.as_os_str().is_empty()).unwrap_or(Path::new("."));
+    let dir = crate::atomic::parent_dir(&opts.out);
     std::fs::create_dir_all(dir).with_context(|| format!("{}: cannot create", dir.display()))?;
-    let name = path.file_name().and_then(|n| n.to_str()).unwrap_or("probe.json");
-    let tmp = dir.join(format!(".{name}.{}.tmp", std::process::id()));
-    std::fs::write(&tmp, text).with_context(|| format!("{}: cannot write", tmp.display()))?;
-    std::fs::rename(&tmp, path).with_context(|| format!("{}: cannot rename into place", path.display()))?;
-    Ok(())
+    let text = serde_json::to_string_pretty(&report)?;
+    crate::atomic::write_atomic(&opts.out, text.as_bytes())
+        .with_context(|| format!("{}: cannot write", opts.out.display()))?;
+    Ok(report)
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::learn::rng::SplitMix64;
+    use crate::rng::SplitMix64;
 
     /// Features on a large offset with a small spread (like frozen embeddings); target 0
     /// linear in them, target 1 independent noise.

@@ -520,8 +520,8 @@ fn decode_sample(msg: &[u8], groups: usize, input_dim: usize) -> std::result::Re
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::learn::rng::SplitMix64;
     use crate::learn::router::{pad_coefficients, top_k_per_group};
+    use crate::rng::SplitMix64;
 
     const M: usize = 6;
     const K: usize = 3;

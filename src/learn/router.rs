@@ -17,9 +17,9 @@
 use candle_core::{DType, Device, Tensor, Var};
 use candle_nn::{Module, VarBuilder};
 
-use super::ops::{gelu, sigmoid};
-use super::rng::SplitMix64;
 use super::{shape_err, Result};
+use crate::ops::{gelu, sigmoid};
+use crate::rng::SplitMix64;
 
 /// Sizes of the router (file-facing: saved next to its weights).
 #[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
@@ -144,7 +144,7 @@ impl Router {
         let s = self.scores(r)?;
         let c = top_k_sizes(&s, &self.cfg.group_sizes(), self.cfg.top_k)?;
         match dropout {
-            Some(rng) => rng.drop_entries(&c, self.cfg.dropout),
+            Some(rng) => Ok(rng.drop_entries(&c, self.cfg.dropout)?),
             None => Ok(c),
         }
     }

@@ -14,9 +14,9 @@ use candle_nn::VarBuilder;
 
 use super::frozen::Lin;
 use super::lora::{LoraConfig, LoraLinear};
-use super::ops::{layer_norm, softmax_last_dim};
 use super::Result;
 use crate::embed::clip::VisionConfig;
+use crate::ops::{layer_norm, softmax_last_dim};
 
 #[derive(Clone, Debug)]
 pub struct TapBlock {
@@ -119,6 +119,6 @@ impl TapBlocks {
             x = (x + blk.fc2.forward(&h)?)?;
         }
         let cls = x.narrow(1, 0, 1)?.squeeze(1)?; // (B, D)
-        layer_norm(&cls, &self.post_ln.0, &self.post_ln.1, self.eps)
+        Ok(layer_norm(&cls, &self.post_ln.0, &self.post_ln.1, self.eps)?)
     }
 }

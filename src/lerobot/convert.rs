@@ -16,12 +16,13 @@ use sha2::{Digest, Sha256};
 
 use super::video::VideoCursor;
 use super::{ChannelSource, DataFile, EpisodePlan, LeRobotError, LeRobotVersion, OwnedRows, Plan};
-use crate::convert::{sha256_file, ConvertError, ConvertOptions, Outcome, SourceFormat};
+use crate::convert::{ConvertError, ConvertOptions, Outcome, SourceFormat};
 use crate::format::attrs::{Attr, AttrMap};
 use crate::format::dtype::{Array, DType};
 use crate::format::meta;
 use crate::format::reader::PreparedFile;
 use crate::format::writer::{PreparedWriter, Rows, WriteError};
+use crate::hash::sha256_file;
 
 /// The image orientation of LeRobot frames: as the video shows them, row 0 at the top.
 pub const IMAGE_CONVENTION: &str = "opencv";

@@ -1,9 +1,8 @@
-//! A small seeded generator (SplitMix64), so experts' initial A, router initialisation
-//! and coefficient dropout are reproducible from a seed without a new dependency.
+//! A small seeded generator (SplitMix64), so experts' initial A, router initialisation,
+//! coefficient dropout and random CLIP test weights are reproducible from a seed without
+//! a new dependency. A foundation: the learner and `embed` both use it; errors are candle's.
 
-use candle_core::{DType, Device, Shape, Tensor};
-
-use super::Result;
+use candle_core::{DType, Device, Result, Shape, Tensor};
 
 /// SplitMix64 (Steele, Lea, Flood 2014): 64-bit state, one multiply-xorshift per draw.
 #[derive(Clone, Debug)]
@@ -36,6 +35,19 @@ impl SplitMix64 {
         (-2.0 * u1.ln()).sqrt() * (std::f64::consts::TAU * u2).cos()
     }
 
+    /// Uniform in (0, 1) in f32: 24 random bits, each value the middle of its interval
+    /// (never 0 or 1). The random CLIP weights of `embed::clip::random_weights` use it.
+    pub fn uniform_f32(&mut self) -> f32 {
+        ((self.next_u64() >> 40) as f32 + 0.5) / (1u64 << 24) as f32
+    }
+
+    /// Standard normal in f32 (Box–Muller on two [`SplitMix64::uniform_f32`]; one of the
+    /// pair is discarded).
+    pub fn normal_f32(&mut self) -> f32 {
+        let (u, v) = (self.uniform_f32(), self.uniform_f32());
+        (-2.0 * u.ln()).sqrt() * (2.0 * std::f32::consts::PI * v).cos()
+    }
+
     /// Inverted dropout: each value zeroed with probability `p`, the kept ones scaled by
     /// 1/(1−p), as `torch.nn.Dropout` in training. `p` = 0 returns `x`.
     pub fn dropout(&mut self, x: &Tensor, p: f64) -> Result<Tensor> {
@@ -57,14 +69,14 @@ impl SplitMix64 {
         }
         let keep: Vec<f32> = (0..x.elem_count()).map(|_| if self.uniform() < p { 0.0 } else { kept }).collect();
         let mask = Tensor::from_vec(keep, x.shape(), x.device())?.to_dtype(x.dtype())?;
-        Ok((x * mask)?)
+        x * mask
     }
 
     /// A tensor of standard normal values.
     pub fn normal_tensor<S: Into<Shape>>(&mut self, shape: S, dtype: DType, device: &Device) -> Result<Tensor> {
         let shape = shape.into();
         let data: Vec<f64> = (0..shape.elem_count()).map(|_| self.normal()).collect();
-        Ok(Tensor::from_vec(data, shape, device)?.to_dtype(dtype)?)
+        Tensor::from_vec(data, shape, device)?.to_dtype(dtype)
     }
 
     /// A tensor uniform in [-bound, bound).
@@ -77,6 +89,20 @@ impl SplitMix64 {
     ) -> Result<Tensor> {
         let shape = shape.into();
         let data: Vec<f64> = (0..shape.elem_count()).map(|_| (2.0 * self.uniform() - 1.0) * bound).collect();
-        Ok(Tensor::from_vec(data, shape, device)?.to_dtype(dtype)?)
+        Tensor::from_vec(data, shape, device)?.to_dtype(dtype)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The f32 normals behind `embed::clip::random_weights` (the tiny CLIP weights of the
+    /// tests): seeded values, bit for bit, so test weights stay the same.
+    #[test]
+    fn f32_normals_are_stable() {
+        let mut r = SplitMix64::new(7);
+        let bits: Vec<u32> = (0..4).map(|_| r.normal_f32().to_bits()).collect();
+        assert_eq!(bits, [0x3fae_b812, 0xbecb_0530, 0x3b93_6818, 0xbf14_a310]);
     }
 }
