@@ -16,7 +16,6 @@
 //!   (`dataset_from_index`, `dataset_to_index`) and video span
 //!   (`videos/<key>/from_timestamp`), `meta/tasks.parquet`, `meta/stats.json`.
 
-pub mod convert;
 pub mod table;
 pub mod video;
 

@@ -5,8 +5,6 @@
 //! any structural problem, before an output exists; `read_demo` then streams one
 //! demonstration at a time.
 
-pub mod export;
-
 use std::collections::BTreeMap;
 use std::io::Read;
 use std::path::{Path, PathBuf};

@@ -4,9 +4,9 @@ use std::sync::atomic::{AtomicU64, Ordering};
 use std::time::Instant;
 
 use anyhow::Context;
+use dmpel::convert::lerobot::{convert_task, task_jobs, TaskJob};
 use dmpel::convert::{convert_file, output_name, ConvertOptions, Outcome as Done};
 use dmpel::format::writer::{Compression, WriterOptions};
-use dmpel::lerobot::convert::{convert_task, task_jobs, TaskJob};
 use dmpel::lerobot::{self, MapRule, Preset};
 use indicatif::{ProgressBar, ProgressStyle};
 use rayon::prelude::*;

@@ -1,8 +1,8 @@
 use std::path::PathBuf;
 
 use anyhow::Context;
+use dmpel::convert::export::export;
 use dmpel::format::reader::PreparedFile;
-use dmpel::libero::export::export;
 
 use super::collect_inputs;
 use crate::{Outcome, UsageError};

@@ -14,15 +14,15 @@ use std::sync::{Arc, Mutex};
 
 use sha2::{Digest, Sha256};
 
-use super::video::VideoCursor;
-use super::{ChannelSource, DataFile, EpisodePlan, LeRobotError, LeRobotVersion, OwnedRows, Plan};
-use crate::convert::{ConvertError, ConvertOptions, Outcome, SourceFormat};
+use super::{ConvertError, ConvertOptions, Outcome, SourceFormat};
 use crate::format::attrs::{Attr, AttrMap};
 use crate::format::dtype::{Array, DType};
 use crate::format::meta;
 use crate::format::reader::PreparedFile;
 use crate::format::writer::{PreparedWriter, Rows, WriteError};
 use crate::hash::sha256_file;
+use crate::lerobot::video::VideoCursor;
+use crate::lerobot::{self, ChannelSource, DataFile, EpisodePlan, LeRobotError, LeRobotVersion, OwnedRows, Plan};
 
 /// The image orientation of LeRobot frames: as the video shows them, row 0 at the top.
 pub const IMAGE_CONVENTION: &str = "opencv";
@@ -74,13 +74,13 @@ pub fn task_jobs(plan: Plan) -> Vec<TaskJob> {
     }
     let mut stems: BTreeMap<String, usize> = BTreeMap::new();
     for t in by_task.keys() {
-        *stems.entry(super::task_file_stem(&plan.tasks[t])).or_default() += 1;
+        *stems.entry(lerobot::task_file_stem(&plan.tasks[t])).or_default() += 1;
     }
     by_task
         .into_iter()
         .map(|(task_index, episodes)| {
             let task = plan.tasks[&task_index].clone();
-            let stem = super::task_file_stem(&task);
+            let stem = lerobot::task_file_stem(&task);
             let stem = if stems[&stem] > 1 { format!("{stem}_task{task_index}") } else { stem };
             let frames = episodes.iter().map(|&i| plan.episodes[i].length as u64).sum();
             TaskJob {
@@ -186,7 +186,7 @@ fn episode_attrs(plan: &Plan, e: &EpisodePlan) -> AttrMap {
     m
 }
 
-type RowsResult = Result<super::EpisodeRows, String>;
+type RowsResult = Result<lerobot::EpisodeRows, String>;
 type Frames = Option<Result<Vec<u8>, String>>;
 
 /// The parquet side: each episode's rows, in turn; the timestamps go to the cameras.
@@ -198,10 +198,10 @@ fn rows_stage(job: &TaskJob, to_cams: Vec<SyncSender<Option<Vec<f64>>>>, to_writ
         let fresh = !matches!(&cache, Some(Ok(f)) if f.path == e.data_file)
             && !matches!(&cache, Some(Err((p, _))) if *p == e.data_file);
         if fresh {
-            cache = Some(super::read_data_file(plan, &e.data_file).map_err(|m| (e.data_file.clone(), m)));
+            cache = Some(lerobot::read_data_file(plan, &e.data_file).map_err(|m| (e.data_file.clone(), m)));
         }
         let r = match &cache {
-            Some(Ok(f)) => super::episode_rows(plan, e, f).map_err(|m| ep_err(&e.data_file, e.index, m)),
+            Some(Ok(f)) => lerobot::episode_rows(plan, e, f).map_err(|m| ep_err(&e.data_file, e.index, m)),
             Some(Err((p, m))) => Err(ep_err(p, e.index, m)),
             None => Err(ep_err(&e.data_file, e.index, "not read")),
         };

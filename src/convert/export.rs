@@ -6,11 +6,11 @@ use std::str::FromStr;
 
 use hdf5::types::{FixedAscii, FixedUnicode, TypeDescriptor, VarLenAscii, VarLenUnicode};
 
-use super::{Extra, ExtraKind, ExtraMap, MAX_FIXED_STRING};
 use crate::format::attrs::{self, Attr, AttrMap, Charset};
 use crate::format::dtype::{Array, DType};
 use crate::format::meta;
 use crate::format::reader::{PreparedFile, ReadError};
+use crate::libero::{Extra, ExtraKind, ExtraMap, MAX_FIXED_STRING};
 
 #[derive(Debug, thiserror::Error)]
 pub enum ExportError {
