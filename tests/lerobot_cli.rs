@@ -79,7 +79,7 @@ fn video_of(dataset: &Path, truth: &Value, cam: &str, idx: i64) -> (PathBuf, usi
 }
 
 fn stem(task: &str) -> String {
-    dmpel::lerobot::task_file_stem(task)
+    dmpel::convert::lerobot::task_file_stem(task)
 }
 
 fn mean_abs_diff(a: &[u8], b: &[u8]) -> f64 {

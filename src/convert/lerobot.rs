@@ -74,13 +74,13 @@ pub fn task_jobs(plan: Plan) -> Vec<TaskJob> {
     }
     let mut stems: BTreeMap<String, usize> = BTreeMap::new();
     for t in by_task.keys() {
-        *stems.entry(lerobot::task_file_stem(&plan.tasks[t])).or_default() += 1;
+        *stems.entry(task_file_stem(&plan.tasks[t])).or_default() += 1;
     }
     by_task
         .into_iter()
         .map(|(task_index, episodes)| {
             let task = plan.tasks[&task_index].clone();
-            let stem = lerobot::task_file_stem(&task);
+            let stem = task_file_stem(&task);
             let stem = if stems[&stem] > 1 { format!("{stem}_task{task_index}") } else { stem };
             let frames = episodes.iter().map(|&i| plan.episodes[i].length as u64).sum();
             TaskJob {
@@ -427,4 +427,35 @@ pub fn convert_task(
     tmp_path.persist(&output).map_err(|e| werr(e.error.to_string()))?;
     drop(f);
     Ok(Outcome::Written { output, episodes: written, steps, input_bytes: source_bytes, output_bytes, skipped })
+}
+
+/// The prepared file's name for a task: its text, lowercased, runs of characters
+/// outside `[a-z0-9]` replaced by `_`, at most 120 characters.
+pub fn task_file_stem(task: &str) -> String {
+    let mut s = String::new();
+    for c in task.to_lowercase().chars() {
+        if c.is_ascii_alphanumeric() {
+            s.push(c);
+        } else if !s.ends_with('_') {
+            s.push('_');
+        }
+    }
+    let s = s.trim_matches('_');
+    let s: String = s.chars().take(120).collect();
+    if s.is_empty() {
+        "task".into()
+    } else {
+        s.trim_end_matches('_').to_string()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn task_names_become_file_stems() {
+        assert_eq!(task_file_stem("Put the black bowl on the plate."), "put_the_black_bowl_on_the_plate");
+        assert_eq!(task_file_stem("  ?? "), "task");
+    }
 }
