@@ -7,18 +7,16 @@
 //! few episodes whatever the dataset's size.
 
 use std::collections::BTreeMap;
-use std::io::{BufWriter, Write};
 use std::path::{Path, PathBuf};
 use std::sync::mpsc::{sync_channel, Receiver, SyncSender};
 use std::sync::{Arc, Mutex};
 
 use sha2::{Digest, Sha256};
 
-use super::{ConvertError, ConvertOptions, Outcome, SourceFormat};
+use super::{output, ConvertError, ConvertOptions, Outcome, SourceFormat};
 use crate::format::attrs::{Attr, AttrMap};
 use crate::format::dtype::{Array, DType};
 use crate::format::meta;
-use crate::format::reader::PreparedFile;
 use crate::format::writer::{PreparedWriter, Rows, WriteError};
 use crate::hash::sha256_file;
 use crate::lerobot::video::VideoCursor;
@@ -275,16 +273,14 @@ pub fn convert_task(
     let mut digest = None;
     if output.exists() && !opts.overwrite {
         let (sha, ..) = digest.insert(job.digest());
-        if PreparedFile::open(&output).ok().is_some_and(|f| f.info().get("source_sha256") == Some(&*sha)) {
+        if output::up_to_date(&output, sha) {
             progress(job.frames);
             return Ok(Outcome::UpToDate { output });
         }
         return Err(ConvertError::Exists(output));
     }
     let werr = |e: String| ConvertError::Write(output.clone(), e);
-    let tmp = crate::atomic::temp_file(out_dir, ".dmpel-convert-", ".mcap.tmp").map_err(|e| werr(e.to_string()))?;
-    let (tmp_file, tmp_path) = tmp.into_parts();
-    let w = BufWriter::with_capacity(1 << 20, tmp_file);
+    let (w, tmp_path) = output::temp_output(out_dir, &output)?;
     let mut writer = PreparedWriter::new(w, plan.keys.clone(), plan.fps, IMAGE_CONVENTION, &opts.writer)
         .map_err(|e| werr(e.to_string()))?;
     let cams: Vec<(usize, String, (usize, usize))> = plan
@@ -418,14 +414,8 @@ pub fn convert_task(
     if let Some(s) = stats {
         extra.push((meta::LEROBOT_STATS.to_string(), json(s)));
     }
-    let mut w = writer.finish(info, extra).map_err(|e| werr(e.to_string()))?;
-    w.flush().map_err(|e| werr(e.to_string()))?;
-    let f = w.into_inner().map_err(|e| werr(e.to_string()))?;
-    f.sync_all().map_err(|e| werr(e.to_string()))?;
-    let output_bytes = f.metadata().map(|m| m.len()).unwrap_or(0);
-    // The file (and its lock) stays open until the rename is done.
-    tmp_path.persist(&output).map_err(|e| werr(e.error.to_string()))?;
-    drop(f);
+    let w = writer.finish(info, extra).map_err(|e| werr(e.to_string()))?;
+    let output_bytes = output::persist(w, tmp_path, &output)?;
     Ok(Outcome::Written { output, episodes: written, steps, input_bytes: source_bytes, output_bytes, skipped })
 }
 

@@ -6,13 +6,11 @@
 //! renamed into place; an output converted from this very source is left as is.
 
 use std::collections::BTreeMap;
-use std::io::{BufWriter, Write};
 use std::path::Path;
 
-use super::{output_name, ConvertError, ConvertOptions, Outcome, SourceFormat};
+use super::{output, output_name, ConvertError, ConvertOptions, Outcome, SourceFormat};
 use crate::format::attrs::{Attr, AttrMap};
 use crate::format::meta;
-use crate::format::reader::PreparedFile;
 use crate::format::writer::{PreparedWriter, WriteError};
 use crate::hash::sha256_file;
 use crate::libero;
@@ -33,17 +31,15 @@ pub(super) fn convert_libero(
     // With --overwrite the output is rewritten whatever it holds: no need to hash first.
     if output.exists() && !opts.overwrite {
         let sha = sha256_file(input).map_err(|e| ConvertError::Read(input.into(), e))?;
-        if PreparedFile::open(&output).ok().is_some_and(|f| f.info().get("source_sha256") == Some(&sha)) {
+        if output::up_to_date(&output, &sha) {
             progress(plan.data_bytes);
             return Ok(Outcome::UpToDate { output });
         }
         return Err(ConvertError::Exists(output));
     }
     let werr = |e: String| ConvertError::Write(output.clone(), e);
-    let tmp = crate::atomic::temp_file(out_dir, ".dmpel-convert-", ".mcap.tmp").map_err(|e| werr(e.to_string()))?;
-    let (tmp_file, tmp_path) = tmp.into_parts();
+    let (w, tmp_path) = output::temp_output(out_dir, &output)?;
     let source = libero::Source::open(&plan)?;
-    let w = BufWriter::with_capacity(1 << 20, tmp_file);
     let mut writer =
         PreparedWriter::new(w, plan.keys.clone(), plan.control_rate_hz, &plan.image_convention, &opts.writer)
             .map_err(|e| werr(e.to_string()))?;
@@ -100,14 +96,8 @@ pub(super) fn convert_libero(
             plan.extra.iter().map(|(k, v)| (k.clone(), serde_json::to_string(v).unwrap_or_default())).collect();
         extra.push((meta::HDF5_EXTRA.to_string(), record));
     }
-    let mut w = writer.finish(info, extra).map_err(|e| werr(e.to_string()))?;
-    w.flush().map_err(|e| werr(e.to_string()))?;
-    let f = w.into_inner().map_err(|e| werr(e.to_string()))?;
-    f.sync_all().map_err(|e| werr(e.to_string()))?;
-    let output_bytes = f.metadata().map(|m| m.len()).unwrap_or(0);
-    // The file (and its lock) stays open until the rename is done.
-    tmp_path.persist(&output).map_err(|e| werr(e.error.to_string()))?;
-    drop(f);
+    let w = writer.finish(info, extra).map_err(|e| werr(e.to_string()))?;
+    let output_bytes = output::persist(w, tmp_path, &output)?;
     Ok(Outcome::Written {
         output,
         episodes: plan.demos.len(),

@@ -7,6 +7,7 @@
 pub mod export;
 pub mod lerobot;
 mod libero;
+mod output;
 
 use std::path::{Path, PathBuf};
 
