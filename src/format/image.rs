@@ -41,8 +41,21 @@ pub fn decode_image(bytes: &[u8], height: usize, width: usize, out: &mut Vec<u8>
     if (h, w) != (height, width) {
         return Err(format!("image is {h}x{w}, info.json says {height}x{width}"));
     }
-    let mut sc = ff::software::scaling::Context::get(
-        frame.format(),
+    let mut sc = rgb24_scaler(frame.format(), w, h).map_err(|e| format!("cannot convert the image to rgb24: {e}"))?;
+    let mut rgb = ff::frame::Video::empty();
+    sc.run(&frame, &mut rgb).map_err(|e| format!("cannot convert the image to rgb24: {e}"))?;
+    push_rgb_rows(&rgb, w, h, out);
+    Ok(())
+}
+
+/// A converter from `fmt` frames of w×h to packed rgb24 of the same size.
+pub(crate) fn rgb24_scaler(
+    fmt: ff::format::Pixel,
+    w: usize,
+    h: usize,
+) -> Result<ff::software::scaling::Context, ff::Error> {
+    ff::software::scaling::Context::get(
+        fmt,
         w as u32,
         h as u32,
         ff::format::Pixel::RGB24,
@@ -50,13 +63,13 @@ pub fn decode_image(bytes: &[u8], height: usize, width: usize, out: &mut Vec<u8>
         h as u32,
         ff::software::scaling::Flags::BILINEAR,
     )
-    .map_err(|e| format!("cannot convert the image to rgb24: {e}"))?;
-    let mut rgb = ff::frame::Video::empty();
-    sc.run(&frame, &mut rgb).map_err(|e| format!("cannot convert the image to rgb24: {e}"))?;
+}
+
+/// Appends the h rows of w rgb24 pixels of `rgb` to `out`, without the stride's padding.
+pub(crate) fn push_rgb_rows(rgb: &ff::frame::Video, w: usize, h: usize, out: &mut Vec<u8>) {
     let stride = rgb.stride(0);
     let data = rgb.data(0);
     for y in 0..h {
         out.extend_from_slice(&data[y * stride..y * stride + w * 3]);
     }
-    Ok(())
 }

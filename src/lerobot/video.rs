@@ -13,6 +13,7 @@ use ffmpeg_next as ff;
 const SEEK_AHEAD_S: f64 = 2.0;
 
 pub use crate::format::image::{decode_image, init};
+use crate::format::image::{push_rgb_rows, rgb24_scaler};
 
 /// An open video file, positioned somewhere in its stream.
 pub struct VideoCursor {
@@ -193,27 +194,13 @@ impl VideoCursor {
             .as_ref()
             .is_none_or(|s| s.input().format != fmt || s.input().width as usize != w || s.input().height as usize != h);
         if stale {
-            self.scaler = Some(
-                ff::software::scaling::Context::get(
-                    fmt,
-                    w as u32,
-                    h as u32,
-                    ff::format::Pixel::RGB24,
-                    w as u32,
-                    h as u32,
-                    ff::software::scaling::Flags::BILINEAR,
-                )
-                .map_err(|e| format!("cannot convert {fmt:?} frames to rgb24: {e}"))?,
-            );
+            self.scaler =
+                Some(rgb24_scaler(fmt, w, h).map_err(|e| format!("cannot convert {fmt:?} frames to rgb24: {e}"))?);
         }
         let mut rgb = ff::frame::Video::empty();
         let scaler = self.scaler.as_mut().ok_or("no scaler")?;
         scaler.run(frame, &mut rgb).map_err(|e| format!("cannot convert a frame to rgb24: {e}"))?;
-        let stride = rgb.stride(0);
-        let data = rgb.data(0);
-        for y in 0..h {
-            out.extend_from_slice(&data[y * stride..y * stride + w * 3]);
-        }
+        push_rgb_rows(&rgb, w, h, out);
         Ok(())
     }
 }
