@@ -7,21 +7,20 @@
 //! few episodes whatever the dataset's size.
 
 use std::collections::BTreeMap;
-use std::io::{BufWriter, Write};
 use std::path::{Path, PathBuf};
 use std::sync::mpsc::{sync_channel, Receiver, SyncSender};
 use std::sync::{Arc, Mutex};
 
 use sha2::{Digest, Sha256};
 
-use super::video::VideoCursor;
-use super::{ChannelSource, DataFile, EpisodePlan, LeRobotError, LeRobotVersion, OwnedRows, Plan};
-use crate::convert::{sha256_file, ConvertError, ConvertOptions, Outcome, SourceFormat};
+use super::{output, ConvertError, ConvertOptions, Outcome, SourceFormat};
 use crate::format::attrs::{Attr, AttrMap};
 use crate::format::dtype::{Array, DType};
 use crate::format::meta;
-use crate::format::reader::PreparedFile;
 use crate::format::writer::{PreparedWriter, Rows, WriteError};
+use crate::hash::sha256_file;
+use crate::lerobot::video::VideoCursor;
+use crate::lerobot::{self, ChannelSource, DataFile, EpisodePlan, LeRobotError, LeRobotVersion, OwnedRows, Plan};
 
 /// The image orientation of LeRobot frames: as the video shows them, row 0 at the top.
 pub const IMAGE_CONVENTION: &str = "opencv";
@@ -73,13 +72,13 @@ pub fn task_jobs(plan: Plan) -> Vec<TaskJob> {
     }
     let mut stems: BTreeMap<String, usize> = BTreeMap::new();
     for t in by_task.keys() {
-        *stems.entry(super::task_file_stem(&plan.tasks[t])).or_default() += 1;
+        *stems.entry(task_file_stem(&plan.tasks[t])).or_default() += 1;
     }
     by_task
         .into_iter()
         .map(|(task_index, episodes)| {
             let task = plan.tasks[&task_index].clone();
-            let stem = super::task_file_stem(&task);
+            let stem = task_file_stem(&task);
             let stem = if stems[&stem] > 1 { format!("{stem}_task{task_index}") } else { stem };
             let frames = episodes.iter().map(|&i| plan.episodes[i].length as u64).sum();
             TaskJob {
@@ -185,7 +184,7 @@ fn episode_attrs(plan: &Plan, e: &EpisodePlan) -> AttrMap {
     m
 }
 
-type RowsResult = Result<super::EpisodeRows, String>;
+type RowsResult = Result<lerobot::EpisodeRows, String>;
 type Frames = Option<Result<Vec<u8>, String>>;
 
 /// The parquet side: each episode's rows, in turn; the timestamps go to the cameras.
@@ -197,10 +196,10 @@ fn rows_stage(job: &TaskJob, to_cams: Vec<SyncSender<Option<Vec<f64>>>>, to_writ
         let fresh = !matches!(&cache, Some(Ok(f)) if f.path == e.data_file)
             && !matches!(&cache, Some(Err((p, _))) if *p == e.data_file);
         if fresh {
-            cache = Some(super::read_data_file(plan, &e.data_file).map_err(|m| (e.data_file.clone(), m)));
+            cache = Some(lerobot::read_data_file(plan, &e.data_file).map_err(|m| (e.data_file.clone(), m)));
         }
         let r = match &cache {
-            Some(Ok(f)) => super::episode_rows(plan, e, f).map_err(|m| ep_err(&e.data_file, e.index, m)),
+            Some(Ok(f)) => lerobot::episode_rows(plan, e, f).map_err(|m| ep_err(&e.data_file, e.index, m)),
             Some(Err((p, m))) => Err(ep_err(p, e.index, m)),
             None => Err(ep_err(&e.data_file, e.index, "not read")),
         };
@@ -274,16 +273,14 @@ pub fn convert_task(
     let mut digest = None;
     if output.exists() && !opts.overwrite {
         let (sha, ..) = digest.insert(job.digest());
-        if PreparedFile::open(&output).ok().is_some_and(|f| f.info().get("source_sha256") == Some(&*sha)) {
+        if output::up_to_date(&output, sha) {
             progress(job.frames);
             return Ok(Outcome::UpToDate { output });
         }
         return Err(ConvertError::Exists(output));
     }
     let werr = |e: String| ConvertError::Write(output.clone(), e);
-    let tmp = crate::atomic::temp_file(out_dir, ".dmpel-convert-", ".mcap.tmp").map_err(|e| werr(e.to_string()))?;
-    let (tmp_file, tmp_path) = tmp.into_parts();
-    let w = BufWriter::with_capacity(1 << 20, tmp_file);
+    let (w, tmp_path) = output::temp_output(out_dir, &output)?;
     let mut writer = PreparedWriter::new(w, plan.keys.clone(), plan.fps, IMAGE_CONVENTION, &opts.writer)
         .map_err(|e| werr(e.to_string()))?;
     let cams: Vec<(usize, String, (usize, usize))> = plan
@@ -417,13 +414,38 @@ pub fn convert_task(
     if let Some(s) = stats {
         extra.push((meta::LEROBOT_STATS.to_string(), json(s)));
     }
-    let mut w = writer.finish(info, extra).map_err(|e| werr(e.to_string()))?;
-    w.flush().map_err(|e| werr(e.to_string()))?;
-    let f = w.into_inner().map_err(|e| werr(e.to_string()))?;
-    f.sync_all().map_err(|e| werr(e.to_string()))?;
-    let output_bytes = f.metadata().map(|m| m.len()).unwrap_or(0);
-    // The file (and its lock) stays open until the rename is done.
-    tmp_path.persist(&output).map_err(|e| werr(e.error.to_string()))?;
-    drop(f);
+    let w = writer.finish(info, extra).map_err(|e| werr(e.to_string()))?;
+    let output_bytes = output::persist(w, tmp_path, &output)?;
     Ok(Outcome::Written { output, episodes: written, steps, input_bytes: source_bytes, output_bytes, skipped })
+}
+
+/// The prepared file's name for a task: its text, lowercased, runs of characters
+/// outside `[a-z0-9]` replaced by `_`, at most 120 characters.
+pub fn task_file_stem(task: &str) -> String {
+    let mut s = String::new();
+    for c in task.to_lowercase().chars() {
+        if c.is_ascii_alphanumeric() {
+            s.push(c);
+        } else if !s.ends_with('_') {
+            s.push('_');
+        }
+    }
+    let s = s.trim_matches('_');
+    let s: String = s.chars().take(120).collect();
+    if s.is_empty() {
+        "task".into()
+    } else {
+        s.trim_end_matches('_').to_string()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn task_names_become_file_stems() {
+        assert_eq!(task_file_stem("Put the black bowl on the plate."), "put_the_black_bowl_on_the_plate");
+        assert_eq!(task_file_stem("  ?? "), "task");
+    }
 }
