@@ -330,6 +330,29 @@ fn baselines_train_only_what_they_should() {
     }
 }
 
+/// Determinism: two processes of multitask (every base weight of the policy trains, from
+/// the var map) with a clip that fires on every step end bit-identical. The gradient
+/// norm sums over the vars in name order; in the var map's hash order the sum's last bits
+/// (and so the clipped steps' weights) changed from one process to the next.
+#[test]
+fn multitask_is_bit_identical_across_processes_when_clipping_fires() {
+    let st = setup();
+    let runs: Vec<PathBuf> = (0..2).map(|i| st.root.join(format!("run-multitask-clip-{i}"))).collect();
+    for run in &runs {
+        ok(&lifelong("multitask", run, &["--grad-clip", "1e-3"]), "multitask --grad-clip 1e-3");
+    }
+    let state = |run: &Path| read_json(&run.join("task-02").join("state.json"));
+    let clipped =
+        state(&runs[0])["grad_norms"].as_array().map(|e| e.iter().map(|g| g["clipped"].as_u64()).collect::<Vec<_>>());
+    assert!(
+        clipped.as_ref().is_some_and(|c| !c.is_empty() && c.iter().all(|n| n.is_some_and(|n| n > 0))),
+        "the clip must fire: {clipped:?}"
+    );
+    let bytes = |run: &Path| std::fs::read(run.join("task-02").join("policy.safetensors")).expect("checkpoint");
+    assert!(bytes(&runs[0]) == bytes(&runs[1]), "multitask weights differ between two processes with the same seed");
+    assert_eq!(state(&runs[0])["grad_norms"], state(&runs[1])["grad_norms"]);
+}
+
 /// PackNet: every task trains only still-free weights and owns a quarter of them after
 /// pruning; biases and norms stay pretrained; task i sees, in any later checkpoint, the
 /// weights it had after its own task, bit for bit (also through the runtime, by slot);

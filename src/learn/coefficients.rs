@@ -16,8 +16,8 @@ use super::iscil::{self, Skills};
 use super::l2m::{self, Keys};
 use super::method::Method;
 use super::policy::{Policy, SUBMODULES};
-use super::rng::SplitMix64;
 use super::router::{top_k_sizes, Router};
+use crate::rng::SplitMix64;
 
 /// Where a method's coefficients come from.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]

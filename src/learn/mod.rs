@@ -25,14 +25,12 @@ pub mod lifelong;
 pub mod lora;
 pub mod method;
 pub mod normalize;
-pub use crate::ops; // moved to src/ops.rs (issue 14)
 pub mod packnet;
 pub mod policy;
 pub mod pretrain;
 pub mod probe;
 pub mod render;
 pub mod replay;
-pub use crate::rng; // moved to src/rng.rs (issue 14)
 pub mod router;
 pub mod runtime;
 pub mod schedule;

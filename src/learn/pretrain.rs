@@ -22,7 +22,7 @@ use super::data::{frame_batch, run_anchors, shuffle, Manifest, Source, TaskData}
 use super::encoders::{write_wordpiece_tokenizer, Encoders};
 use super::normalize::{fold_embedding_stats, image_key, InputStats, RunningStats, GRIPPER_KEY, JOINT_KEY, TEXT_KEY};
 use super::policy::{init_vars, Inputs, Policy, PolicyConfig};
-use super::train::{OptimConfig, Trainer};
+use super::train::{vars_by_name, OptimConfig, Trainer};
 use crate::embed::clip::{ClipText, ClipVision};
 use crate::embed::preprocess::ImageSize;
 use crate::embed::tokenizer::{ClipTokenizer, TEXT_TOKENS};
@@ -152,7 +152,7 @@ pub fn pretrain(opts: &PretrainOptions, log: &dyn Fn(String)) -> anyhow::Result<
     let mut all: Vec<_> = tasks.iter().enumerate().flat_map(|(i, t)| run_anchors(i, t, RUN)).collect();
     let per_batch = (opts.batch / RUN).max(1);
     let per_epoch = all.len().div_ceil(per_batch);
-    let vars = varmap.all_vars();
+    let vars = vars_by_name(&varmap);
     let mut trainer = Trainer::new(vars, opts.optim.clone(), per_epoch * opts.epochs)?;
     log(format!(
         "pretrain: preset {}, {} trainable parameters, {} windows, {} batches of {} runs of {RUN} windows per epoch",

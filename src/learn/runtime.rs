@@ -25,10 +25,10 @@ use super::gmm::ActionChoice;
 use super::iscil::{context_width, Skills};
 use super::packnet::{masked_vars, PackNet, SlotWeights};
 use super::policy::{Inputs, SUBMODULES};
-use super::rng::SplitMix64;
 use super::tail::{copied_vars, TaskCopies};
 use crate::embed::preprocess::{Flip, Preprocess};
 use crate::embed::{Encoder, StoreDType};
+use crate::rng::SplitMix64;
 
 /// Inference settings.
 #[derive(Clone, Debug)]

@@ -10,7 +10,7 @@
 //! step (AdamW's decoupled weight decay would move them otherwise), bit for bit.
 
 use candle_core::{Tensor, Var};
-use candle_nn::{AdamW, Optimizer, ParamsAdamW};
+use candle_nn::{AdamW, Optimizer, ParamsAdamW, VarMap};
 use serde::{Deserialize, Serialize};
 
 use super::schedule::{clip_grad_norm, Schedule};
@@ -59,6 +59,16 @@ impl ElementMask {
     pub fn count(&self) -> candle_core::Result<usize> {
         Ok(self.trainable.to_dtype(candle_core::DType::U32)?.sum_all()?.to_scalar::<u32>()? as usize)
     }
+}
+
+/// Every var of `vm`, sorted by name: `VarMap::all_vars` follows its hash map's random
+/// order, which changes the summation order of the gradient norm (and so its last bits,
+/// and the clipped steps' weights) from one process to the next.
+pub fn vars_by_name(vm: &VarMap) -> Vec<Var> {
+    let data = vm.data().lock().unwrap_or_else(|e| e.into_inner());
+    let mut named: Vec<(&String, &Var)> = data.iter().collect();
+    named.sort_by(|a, b| a.0.cmp(b.0));
+    named.into_iter().map(|(_, v)| v.clone()).collect()
 }
 
 /// AdamW over a fixed set of vars with a schedule and clipping. The vars may come in
@@ -160,6 +170,31 @@ impl Trainer {
 mod tests {
     use super::*;
     use candle_core::Device;
+
+    /// The trainer's vars (and so the gradient norm's summation order) follow the names,
+    /// whatever order the var map was filled in.
+    #[test]
+    fn vars_by_name_ignore_insertion_order() {
+        let names =
+            ["temporal.pos", "head.l1.weight", "vision.agentview_rgb.weight", "fusion.l2.bias", "text.proj.weight"];
+        let mut sorted = names.to_vec();
+        sorted.sort();
+        // each var holds its name's rank in the sorted list
+        let rank = |n: &str| sorted.iter().position(|m| *m == n).expect("name") as f32;
+        let order = |names: &[&str]| -> Vec<f32> {
+            let vm = VarMap::new();
+            let vb = candle_nn::VarBuilder::from_varmap(&vm, candle_core::DType::F32, &Device::Cpu);
+            for n in names {
+                vb.get_with_hints(1, n, candle_nn::Init::Const(rank(n).into())).expect("var");
+            }
+            vars_by_name(&vm).iter().map(|v| v.as_tensor().to_vec1::<f32>().expect("values")[0]).collect()
+        };
+        let want: Vec<f32> = (0..names.len()).map(|i| i as f32).collect();
+        let mut reversed = names.to_vec();
+        reversed.reverse();
+        assert_eq!(order(&names), want);
+        assert_eq!(order(&reversed), want);
+    }
 
     #[test]
     fn grad_stats_count_norms_and_clipping() {

@@ -16,9 +16,9 @@ use crate::learn::data::{cache_batch, shuffle, Sample, TaskData};
 use crate::learn::iscil;
 use crate::learn::l2m;
 use crate::learn::packnet::{self, PackNet, Trains};
-use crate::learn::rng::SplitMix64;
 use crate::learn::tail;
 use crate::learn::train::{ElementMask, Trainer};
+use crate::rng::SplitMix64;
 
 /// ER: a random `er_fraction` of the training windows of every task before `slot`.
 pub fn er_memory(cfg: &LifelongConfig, all: &[TaskData], slot: usize) -> Vec<Sample> {

@@ -14,9 +14,9 @@ use crate::learn::checkpoint::{Loaded, PolicyMeta};
 use crate::learn::data::{cache_batch, shuffle, Sample, TaskData};
 use crate::learn::policy::SUBMODULES;
 use crate::learn::replay::ReplayBuffer;
-use crate::learn::rng::SplitMix64;
 use crate::learn::router::Router;
 use crate::learn::train::Trainer;
+use crate::rng::SplitMix64;
 
 /// The kept router's clean coefficients (no dropout) over the task's training windows:
 /// each window's into `activation`, a `replay_ratio` share of (input, coefficients)

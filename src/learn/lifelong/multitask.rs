@@ -13,8 +13,8 @@ use super::task::split_samples;
 use super::Ctx;
 use crate::learn::checkpoint::{save_lifelong, Loaded, PolicyMeta};
 use crate::learn::data::{cache_batch, shuffle, Sample, TaskData};
-use crate::learn::rng::SplitMix64;
-use crate::learn::train::Trainer;
+use crate::learn::train::{vars_by_name, Trainer};
+use crate::rng::SplitMix64;
 
 /// Multitask: all tasks at once, full fine-tuning, the epoch chosen as for the lifelong
 /// methods on the mean over all tasks (selection set, or held-out NLL).
@@ -25,7 +25,7 @@ pub fn multitask(ctx: &Ctx, all: &[TaskData], mut st: Loaded, meta: &mut PolicyM
     let refs: Vec<&TaskData> = all.iter().collect();
     let slots: Vec<usize> = (0..all.len()).collect();
     let mut train: Vec<Sample> = all.iter().enumerate().flat_map(|(k, t)| split_samples(cfg, k, t).0).collect();
-    let vars = st.varmap.all_vars();
+    let vars = vars_by_name(&st.varmap);
     let trainable: usize = vars.iter().map(|v| v.elem_count()).sum();
     let per_epoch = train.len().div_ceil(cfg.batch);
     let mut trainer = Trainer::new(vars, cfg.optim.clone(), per_epoch * cfg.epochs)?;

@@ -24,8 +24,8 @@ use crate::learn::data::{cache_batch, samples, shuffle, Sample, TaskData};
 use crate::learn::ewc::Ewc;
 use crate::learn::l2m;
 use crate::learn::packnet::PackNet;
-use crate::learn::rng::SplitMix64;
 use crate::learn::train::Trainer;
+use crate::rng::SplitMix64;
 
 /// Samples of the training and held-out demos of a task.
 pub fn split_samples(cfg: &LifelongConfig, slot: usize, t: &TaskData) -> (Vec<Sample>, Vec<Sample>) {
