@@ -9,7 +9,7 @@ use std::path::{Path, PathBuf};
 
 use candle_core::Device;
 use common::*;
-use dmpel::embed::cache::{check_cache, CacheError, CacheFile};
+use dmpel::embed::cache::{check_cache, CacheError, CacheFile, CacheStorage};
 use dmpel::embed::clip::{random_weights, ClipConfig, TextConfig, VisionConfig};
 use dmpel::embed::preprocess::ImageSize;
 use dmpel::embed::{self, Encoder, StoreDType};
@@ -174,6 +174,7 @@ fn caches_every_frame_with_metadata_and_skips_valid_caches() {
     ] {
         assert_eq!(r.get(k).map(String::as_str), Some(v), "{k}");
     }
+    assert_eq!(f.storage().unwrap(), CacheStorage { dtype: StoreDType::F16, tap_block: Some(1) });
     assert_eq!(r["source_sha256"], dmpel::hash::sha256_file(&p).unwrap());
     assert_eq!(r["weights_sha256"], dmpel::hash::sha256_file(&weights.join("model.safetensors")).unwrap());
     let tokens: Vec<u32> = serde_json::from_str(&r["instruction_tokens"]).unwrap();

@@ -91,6 +91,41 @@ pub enum Outcome {
     },
 }
 
+/// How a cache stores its embeddings, read back from its record.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct CacheStorage {
+    pub dtype: StoreDType,
+    /// The image-tower block whose input tokens are cached too (`--tap-block`).
+    pub tap_block: Option<usize>,
+}
+
+impl CacheStorage {
+    /// From a cache's `dmpel.embeddings` record (`path` names the file in errors).
+    pub fn from_record(path: &Path, record: &BTreeMap<String, String>) -> Result<CacheStorage, CacheError> {
+        let field = |name: &str| -> Result<&str, CacheError> {
+            record.get(name).map(String::as_str).ok_or_else(|| {
+                CacheError::Format(path.to_path_buf(), format!("{EMBED_RECORD} metadata has no `{name}`"))
+            })
+        };
+        let bad = |name: &str, v: &str, want: &str| {
+            CacheError::Format(
+                path.to_path_buf(),
+                format!("{EMBED_RECORD} metadata: `{name}` is `{v}`, expected {want}"),
+            )
+        };
+        let dtype = match field("dtype")? {
+            "f16" => StoreDType::F16,
+            "f32" => StoreDType::F32,
+            v => return Err(bad("dtype", v, "f16 or f32")),
+        };
+        let tap_block = match field("tap_block")? {
+            "none" => None,
+            v => Some(v.parse().map_err(|_| bad("tap_block", v, "a block index or none"))?),
+        };
+        Ok(CacheStorage { dtype, tap_block })
+    }
+}
+
 /// An open cache file: its records, and reads of one channel of one episode.
 pub struct CacheFile {
     path: PathBuf,
@@ -151,6 +186,12 @@ impl CacheFile {
     /// The `dmpel.embeddings` record: encoder identity, preprocessing, source.
     pub fn record(&self) -> &BTreeMap<String, String> {
         &self.metadata[EMBED_RECORD]
+    }
+
+    /// The recorded storage type and tap block ([`EncoderIdentity::record`]'s `dtype` and
+    /// `tap_block`), typed: a missing or unknown value is an error naming the file and field.
+    pub fn storage(&self) -> Result<CacheStorage, CacheError> {
+        CacheStorage::from_record(&self.path, self.record())
     }
 
     pub fn metadata(&self, name: &str) -> Option<&BTreeMap<String, String>> {
@@ -566,5 +607,39 @@ impl<W: Write + Seek> CacheWriter<W> {
         }
         self.mcap.finish()?;
         Ok(self.mcap.into_inner())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn record(pairs: &[(&str, &str)]) -> BTreeMap<String, String> {
+        pairs.iter().map(|(k, v)| (k.to_string(), v.to_string())).collect()
+    }
+
+    /// The recorded storage reads back typed; a missing or unknown field is an error
+    /// naming the file and the field (never a silent f16).
+    #[test]
+    fn storage_reads_the_record_and_names_bad_fields() {
+        let p = Path::new("caches/task.clip.mcap");
+        let ok = |pairs: &[(&str, &str)]| CacheStorage::from_record(p, &record(pairs)).expect("valid record");
+        assert_eq!(
+            ok(&[("dtype", "f32"), ("tap_block", "none")]),
+            CacheStorage { dtype: StoreDType::F32, tap_block: None }
+        );
+        assert_eq!(
+            ok(&[("dtype", "f16"), ("tap_block", "3")]),
+            CacheStorage { dtype: StoreDType::F16, tap_block: Some(3) }
+        );
+        for (pairs, field) in [
+            (&[("tap_block", "none")][..], "`dtype`"),
+            (&[("dtype", "bf16"), ("tap_block", "none")][..], "`dtype` is `bf16`"),
+            (&[("dtype", "f16")][..], "`tap_block`"),
+            (&[("dtype", "f16"), ("tap_block", "two")][..], "`tap_block` is `two`"),
+        ] {
+            let e = CacheStorage::from_record(p, &record(pairs)).expect_err("invalid record").to_string();
+            assert!(e.contains("caches/task.clip.mcap") && e.contains(field), "{e}");
+        }
     }
 }

@@ -209,8 +209,9 @@ impl TaskData {
                     if let Some(block) = cfg.tap_block {
                         let key = file.key(camera).ok_or_else(|| perr(format!("no `{camera}`")))?;
                         let topic = tap_topic(key);
-                        let recorded = c.record().get("tap_block").cloned().unwrap_or_default();
-                        if recorded != block.to_string() {
+                        let recorded = c.storage().map_err(|e| cerr(e.to_string()))?.tap_block;
+                        if recorded != Some(block) {
+                            let recorded = recorded.map_or_else(|| "none".to_string(), |b| b.to_string());
                             return Err(cerr(format!(
                                 "computed with tap_block `{recorded}`, the policy taps block {block} (cache-embeddings --tap-block {block})"
                             )));

@@ -30,12 +30,9 @@ pub fn check_caches(pretrained: &Path, manifest: &Manifest, tap_block: Option<us
     for t in &manifest.tasks {
         let cache = t.cache.as_ref().with_context(|| format!("task {}: no embedding cache", t.name))?;
         let f = CacheFile::open(cache)?;
-        let dtype = match f.record().get("dtype").map(String::as_str) {
-            Some("f32") => StoreDType::F32,
-            _ => StoreDType::F16,
-        };
+        let storage = f.storage()?;
+        let (dtype, tap) = (storage.dtype, storage.tap_block);
         store = dtype;
-        let tap = f.record().get("tap_block").and_then(|b| b.parse().ok());
         if tap_block.is_some() && tap != tap_block {
             bail!(
                 "{}: computed with tap_block {:?}; the run taps block {:?} (cache-embeddings --tap-block)",
