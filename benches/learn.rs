@@ -16,6 +16,9 @@ use dmpel::learn::policy::{init_vars, Inputs, PolicyConfig, SUBMODULES};
 use dmpel::learn::router::{Router, RouterConfig};
 use dmpel::learn::train::{OptimConfig, Trainer};
 
+#[global_allocator]
+static ALLOCATOR: dmpel::Allocator = dmpel::Allocator;
+
 fn env(name: &str, default: &str) -> String {
     std::env::var(name).unwrap_or_else(|_| default.to_string())
 }

@@ -16,6 +16,9 @@ use dmpel::format::reader::{PreparedFile, WindowSpec};
 use dmpel::format::writer::{PreparedWriter, WriterOptions};
 use dmpel::format::KeySpec;
 
+#[global_allocator]
+static ALLOCATOR: dmpel::Allocator = dmpel::Allocator;
+
 const EPISODES: usize = 50;
 const STEPS: usize = 120;
 const SIZE: usize = 128;

@@ -15,3 +15,10 @@ pub mod ops;
 pub mod report;
 pub mod results;
 pub mod rng;
+
+/// The memory allocator every dmpel program installs (`#[global_allocator] static A:
+/// dmpel::Allocator = dmpel::Allocator;` in each binary, benchmark and the Python module):
+/// mimalloc. With glibc's malloc the learner's tensor buffers go back to the kernel when
+/// freed and are page-faulted (and zeroed) back on the next step; `cargo bench --bench
+/// learn` spent about a fifth of its time there (README, "Benchmarks").
+pub use mimalloc::MiMalloc as Allocator;

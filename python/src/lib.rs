@@ -13,6 +13,9 @@ use dmpel::learn::runtime::{PolicyRuntime, RuntimeOptions};
 use pyo3::exceptions::{PyRuntimeError, PyValueError};
 use pyo3::prelude::*;
 
+#[global_allocator]
+static ALLOCATOR: dmpel::Allocator = dmpel::Allocator;
+
 const JOINTS: usize = 7;
 const GRIPPER: usize = 2;
 

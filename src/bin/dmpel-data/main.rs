@@ -7,6 +7,9 @@
 
 mod cmd;
 
+#[global_allocator]
+static ALLOCATOR: dmpel::Allocator = dmpel::Allocator;
+
 use std::process::ExitCode;
 
 use clap::{Parser, Subcommand};

@@ -8,6 +8,9 @@
 
 mod cmd;
 
+#[global_allocator]
+static ALLOCATOR: dmpel::Allocator = dmpel::Allocator;
+
 use std::path::PathBuf;
 use std::process::ExitCode;
 
