@@ -13,11 +13,12 @@ use memmap2::Mmap;
 
 use super::preprocess::{Flip, ImageSize, Preprocess};
 use super::{EmbedError, Encoder, EncoderIdentity, StoreDType};
+use crate::format::container::{check_format, Container, ContainerError};
 use crate::format::dtype::DType;
 use crate::format::msgs::{self, MessageKind, MESSAGE_ENCODING, SCHEMA_ENCODING};
 use crate::format::reader::{PreparedFile, ReadError};
-use crate::format::writer::{Compression, WriterOptions};
-use crate::format::{meta, step_time_ns, EpisodeInfo, KeySpec, PROFILE, TOOL};
+use crate::format::writer::WriterOptions;
+use crate::format::{meta, step_time_ns, EpisodeInfo, KeySpec, TOOL};
 
 /// `format` of a cache's `dmpel` record.
 pub const CACHE_FORMAT: &str = "dmpel.embeddings";
@@ -140,42 +141,25 @@ impl CacheFile {
     pub fn open(path: impl AsRef<Path>) -> Result<CacheFile, CacheError> {
         let path = path.as_ref().to_path_buf();
         let fmt = |m: String| CacheError::Format(path.clone(), m);
-        let f = std::fs::File::open(&path).map_err(|e| CacheError::Read(path.clone(), e))?;
-        // Safety: read-only mapping; caches are never modified in place (they are written
-        // under a temporary name and renamed).
-        #[allow(unsafe_code)]
-        let mmap = unsafe { Mmap::map(&f) }.map_err(|e| CacheError::Read(path.clone(), e))?;
-        let summary = mcap::Summary::read(&mmap)
-            .map_err(|e| fmt(e.to_string()))?
-            .ok_or_else(|| fmt("no summary section (truncated?)".into()))?;
-        let mut metadata = BTreeMap::new();
-        for idx in &summary.metadata_indexes {
-            let m = mcap::read::metadata(&mmap, idx).map_err(|e| fmt(e.to_string()))?;
-            metadata.insert(m.name, m.metadata);
-        }
-        let info = metadata.get(meta::INFO).ok_or_else(|| fmt(format!("missing metadata record `{}`", meta::INFO)))?;
-        if info.get("format").map(String::as_str) != Some(CACHE_FORMAT) {
-            return Err(fmt(format!("`{}` record: format is not {CACHE_FORMAT}", meta::INFO)));
-        }
-        let version = info.get("format_version").map(String::as_str).unwrap_or("");
-        if version.split('.').next() != Some(CACHE_FORMAT_VERSION) {
-            return Err(fmt(format!(
-                "format_version `{version}` is not supported (this tool reads {CACHE_FORMAT_VERSION})"
-            )));
-        }
+        let c = Container::map(&path).map_err(|e| match e {
+            ContainerError::Io(e) => CacheError::Read(path.clone(), e),
+            e => fmt(e.to_string()),
+        })?;
+        let info = c.record(meta::INFO).map_err(|e| fmt(e.to_string()))?;
+        check_format(meta::INFO, info, Some(CACHE_FORMAT), CACHE_FORMAT_VERSION).map_err(|e| fmt(e.to_string()))?;
         let rate_hz: f64 = info
             .get("control_rate_hz")
             .and_then(|r| r.parse().ok())
             .filter(|r: &f64| *r > 0.0)
             .ok_or_else(|| fmt("control_rate_hz missing or not a positive number".into()))?;
-        let episodes: Vec<EpisodeInfo> = metadata
+        let episodes: Vec<EpisodeInfo> = c
+            .metadata
             .get(meta::EPISODES)
             .and_then(|m| m.get("json"))
             .ok_or_else(|| fmt(format!("missing metadata record `{}`", meta::EPISODES)))
             .and_then(|j| serde_json::from_str(j).map_err(|e| fmt(format!("`{}`: {e}", meta::EPISODES))))?;
-        if !metadata.contains_key(EMBED_RECORD) {
-            return Err(fmt(format!("missing metadata record `{EMBED_RECORD}`")));
-        }
+        c.record(EMBED_RECORD).map_err(|e| fmt(e.to_string()))?;
+        let Container { bytes: mmap, summary, metadata } = c;
         Ok(CacheFile { path, mmap, summary, metadata, episodes, rate_hz })
     }
 
@@ -491,18 +475,12 @@ struct CacheWriter<W: Write + Seek> {
 
 impl<W: Write + Seek> CacheWriter<W> {
     fn new(w: W, cameras: &[KeySpec], opts: &CacheOptions) -> Result<Self, mcap::McapError> {
-        let compression = match opts.writer.compression {
-            Compression::Zstd => Some(mcap::Compression::Zstd),
-            Compression::Lz4 => Some(mcap::Compression::Lz4),
-            Compression::None => None,
-        };
-        let mut mcap = mcap::WriteOptions::new()
-            .profile(PROFILE)
-            .library(TOOL)
-            .compression(compression)
-            .chunk_size(Some(opts.writer.chunk_size))
-            .compression_threads(opts.writer.compression_threads)
-            .create(w)?;
+        let mut mcap = crate::format::container::write_options(
+            opts.writer.compression.mcap(),
+            opts.writer.chunk_size,
+            Some(opts.writer.compression_threads),
+        )
+        .create(w)?;
         let kind = match opts.dtype {
             StoreDType::F16 => MessageKind::Float16Array,
             StoreDType::F32 => MessageKind::Array(DType::Float32),

@@ -3,6 +3,7 @@
 
 pub mod attrs;
 pub mod cdr;
+pub mod container;
 pub mod dtype;
 pub mod image;
 pub mod msgs;

@@ -5,11 +5,11 @@
 //! time range; iterating windows holds one episode of the requested channels at a time.
 
 use std::collections::{BTreeMap, HashMap};
-use std::fs::File;
 use std::path::{Path, PathBuf};
 
 use memmap2::Mmap;
 
+use super::container::{check_format, Container, ContainerError};
 use super::dtype::Array;
 use super::msgs::{self, EpisodeMarker, MessageKind};
 use super::{meta, step_time_ns, EpisodeInfo, KeySpec, EPISODE_TOPIC, FORMAT_VERSION};
@@ -37,38 +37,23 @@ pub struct PreparedFile {
     rate_hz: f64,
 }
 
-fn map_file(path: &Path) -> Result<Mmap, ReadError> {
-    let f = File::open(path).map_err(|e| ReadError::Io(path.into(), e))?;
-    // Safety: the file is opened read-only and prepared files are never modified in place
-    // (writers create a new file and rename it over the old one).
-    #[allow(unsafe_code)]
-    let mmap = unsafe { Mmap::map(&f) }.map_err(|e| ReadError::Io(path.into(), e))?;
-    Ok(mmap)
-}
-
 impl PreparedFile {
     pub fn open(path: impl AsRef<Path>) -> Result<PreparedFile, ReadError> {
         let path = path.as_ref().to_path_buf();
         let fmt = |m: String| ReadError::Format(path.clone(), m);
-        let mmap = map_file(&path)?;
-        let summary = mcap::Summary::read(&mmap)
-            .map_err(|e| ReadError::Mcap(path.clone(), e))?
-            .ok_or_else(|| fmt("has no summary section (not written by dmpel-data, or truncated)".into()))?;
-        let mut metadata = BTreeMap::new();
-        for idx in &summary.metadata_indexes {
-            let m = mcap::read::metadata(&mmap, idx).map_err(|e| ReadError::Mcap(path.clone(), e))?;
-            metadata.insert(m.name, m.metadata);
-        }
-        let info = metadata.get(meta::INFO).ok_or_else(|| fmt(format!("missing metadata record `{}`", meta::INFO)))?;
-        let version = info.get("format_version").map(String::as_str).unwrap_or("");
-        if version.split('.').next() != Some(FORMAT_VERSION) {
-            return Err(fmt(format!("format_version `{version}` is not supported (this tool reads {FORMAT_VERSION})")));
-        }
+        let c = Container::map(&path).map_err(|e| match e {
+            ContainerError::Io(e) => ReadError::Io(path.clone(), e),
+            ContainerError::Mcap(e) => ReadError::Mcap(path.clone(), e),
+            e => fmt(e.to_string()),
+        })?;
+        let info = c.record(meta::INFO).map_err(|e| fmt(e.to_string()))?;
+        check_format(meta::INFO, info, None, FORMAT_VERSION).map_err(|e| fmt(e.to_string()))?;
         let rate_hz: f64 = info
             .get("control_rate_hz")
             .and_then(|r| r.parse().ok())
             .filter(|r: &f64| *r > 0.0)
             .ok_or_else(|| fmt("metadata `dmpel`: control_rate_hz missing or not a positive number".into()))?;
+        let Container { bytes: mmap, summary, metadata } = c;
         let json_record = |name: &str| -> Result<&str, ReadError> {
             metadata
                 .get(name)

@@ -6,12 +6,11 @@ use std::collections::BTreeMap;
 use std::io::{Seek, Write};
 
 use mcap::records::Metadata;
-use mcap::WriteOptions;
 
 use super::attrs::{self, AttrMap};
 use super::dtype::Array;
 use super::msgs::{self, EpisodeMarker, MessageKind, MESSAGE_ENCODING, SCHEMA_ENCODING};
-use super::{meta, next_episode_start_ns, step_time_ns, EpisodeInfo, KeySpec, EPISODE_TOPIC, PROFILE, TOOL};
+use super::{meta, next_episode_start_ns, step_time_ns, EpisodeInfo, KeySpec, EPISODE_TOPIC, TOOL};
 
 /// Chunk compression.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
@@ -19,6 +18,17 @@ pub enum Compression {
     Zstd,
     Lz4,
     None,
+}
+
+impl Compression {
+    /// The mcap crate's value (None: uncompressed chunks).
+    pub fn mcap(self) -> Option<mcap::Compression> {
+        match self {
+            Compression::Zstd => Some(mcap::Compression::Zstd),
+            Compression::Lz4 => Some(mcap::Compression::Lz4),
+            Compression::None => None,
+        }
+    }
 }
 
 #[derive(Clone, Debug)]
@@ -89,18 +99,9 @@ impl<W: Write + Seek> PreparedWriter<W> {
         image_convention: &str,
         opts: &WriterOptions,
     ) -> Result<Self, WriteError> {
-        let compression = match opts.compression {
-            Compression::Zstd => Some(mcap::Compression::Zstd),
-            Compression::Lz4 => Some(mcap::Compression::Lz4),
-            Compression::None => None,
-        };
-        let mut mcap = WriteOptions::new()
-            .profile(PROFILE)
-            .library(TOOL)
-            .compression(compression)
-            .chunk_size(Some(opts.chunk_size))
-            .compression_threads(opts.compression_threads)
-            .create(w)?;
+        let mut mcap =
+            super::container::write_options(opts.compression.mcap(), opts.chunk_size, Some(opts.compression_threads))
+                .create(w)?;
         let mut schemas: BTreeMap<String, u16> = BTreeMap::new();
         let mut schema_id = |mcap: &mut mcap::Writer<W>, kind: MessageKind| -> Result<u16, WriteError> {
             let name = kind.schema_name();

@@ -32,8 +32,9 @@ use mcap::records::{MessageHeader, Metadata};
 
 use super::{shape_err, LearnError, Result};
 use crate::format::cdr::{CdrError, CdrReader, CdrWriter};
+use crate::format::container::{self, Container};
 use crate::format::msgs::{MESSAGE_ENCODING, SCHEMA_ENCODING};
-use crate::format::{PROFILE, TOOL};
+use crate::format::TOOL;
 
 /// Topic of the samples.
 pub const REPLAY_TOPIC: &str = "/replay/sample";
@@ -321,11 +322,7 @@ impl ReplayBuffer {
         let tmp = crate::atomic::temp_file(dir, ".dmpel-replay-", ".mcap.tmp")
             .map_err(|e| ferr(format!("cannot create a temporary file in {}: {e}", dir.display())))?;
         let (file, tmp_path) = tmp.into_parts();
-        let mut w = mcap::WriteOptions::new()
-            .profile(PROFILE)
-            .library(TOOL)
-            .compression(Some(mcap::Compression::Zstd))
-            .chunk_size(Some(1 << 20))
+        let mut w = container::write_options(Some(mcap::Compression::Zstd), 1 << 20, None)
             .create(BufWriter::with_capacity(1 << 20, file))
             .map_err(|e| ferr(e.to_string()))?;
         let mcap_err = |e: mcap::McapError| ferr(e.to_string());
@@ -362,32 +359,13 @@ impl ReplayBuffer {
         let path = path.as_ref();
         let ferr = |msg: String| LearnError::File { path: path.to_path_buf(), msg };
         let bytes = std::fs::read(path).map_err(|e| ferr(format!("cannot read: {e}")))?;
-        let summary = mcap::Summary::read(&bytes)
-            .map_err(|e| ferr(format!("not a readable MCAP file: {e}")))?
-            .ok_or_else(|| ferr("has no summary section (not written by dmpel, or truncated)".into()))?;
-        let mut info = None;
-        for idx in &summary.metadata_indexes {
-            let m = mcap::read::metadata(&bytes, idx).map_err(|e| ferr(format!("metadata `{}`: {e}", idx.name)))?;
-            if m.name == "dmpel" {
-                info = Some(m.metadata);
-            }
-        }
-        let info = info.ok_or_else(|| ferr("missing metadata record `dmpel`".into()))?;
+        let c = Container::from_bytes(bytes.as_slice()).map_err(|e| ferr(e.to_string()))?;
+        let info = c.record("dmpel").map_err(|e| ferr(e.to_string()))?;
+        container::check_format("dmpel", info, Some(REPLAY_FORMAT), REPLAY_FORMAT_VERSION)
+            .map_err(|e| ferr(e.to_string()))?;
         let field = |k: &str| -> Result<&str> {
             info.get(k).map(String::as_str).ok_or_else(|| ferr(format!("metadata `dmpel`: missing `{k}`")))
         };
-        if field("format")? != REPLAY_FORMAT {
-            return Err(ferr(format!(
-                "metadata `dmpel`: format is `{}`, not `{REPLAY_FORMAT}` (not a replay buffer)",
-                field("format")?
-            )));
-        }
-        let version = field("format_version")?;
-        if version.split('.').next() != Some(REPLAY_FORMAT_VERSION) {
-            return Err(ferr(format!(
-                "metadata `dmpel`: format_version `{version}` is not supported (this tool reads {REPLAY_FORMAT_VERSION})"
-            )));
-        }
         let number = |k: &str| -> Result<usize> {
             let v = field(k)?;
             v.parse().map_err(|_| ferr(format!("metadata `dmpel`: `{k}` = `{v}` is not a count")))
