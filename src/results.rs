@@ -230,14 +230,33 @@ impl<'de> Deserialize<'de> for Seconds {
     }
 }
 
+/// Which fixed initial states an evaluation runs on (`tools/dmpel-sim eval --split`).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Split {
+    /// The selection set (LIBERO's states 0–24): choosing a task's epoch.
+    Selection,
+    /// The report set (states 25–49): the success matrix after every task.
+    Report,
+}
+
+impl Split {
+    /// The evaluator's `--split` and the report's `split`.
+    pub fn name(self) -> &'static str {
+        match self {
+            Split::Selection => "selection",
+            Split::Report => "report",
+        }
+    }
+}
+
 /// What `tools/dmpel-sim eval --out FILE` writes (`pipelines/RUNS.md`): the fields the
 /// learner uses; the others (policy, render meshes, videos, …) are ignored here.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct EvalReport {
     pub format: String,
     pub suite: String,
-    /// `selection` or `report`.
-    pub split: String,
+    pub split: Split,
     pub episodes_per_task: u32,
     /// One entry per task asked, in the order of `--tasks`.
     pub tasks: Vec<EvalTask>,
@@ -277,12 +296,12 @@ pub struct EvalCoefficients {
 impl EvalReport {
     /// Checks the report against what was asked: `tasks` as (suite task id, slot) in
     /// order, the split. Errors are (field, message).
-    pub fn check(&self, asked: &[(u32, usize)], split: &str) -> Result<(), (String, String)> {
+    pub fn check(&self, asked: &[(u32, usize)], split: Split) -> Result<(), (String, String)> {
         if self.format != EVAL_FORMAT {
             return Err(("format".into(), format!("expected \"{EVAL_FORMAT}\", found \"{}\"", self.format)));
         }
         if self.split != split {
-            return Err(("split".into(), format!("\"{}\", but \"{split}\" was asked", self.split)));
+            return Err(("split".into(), format!("\"{}\", but \"{}\" was asked", self.split.name(), split.name())));
         }
         if self.tasks.len() != asked.len() {
             return Err(("tasks".into(), format!("{} tasks evaluated, {} asked", self.tasks.len(), asked.len())));
@@ -330,13 +349,13 @@ impl EvalReport {
 
 /// Reads an evaluator's report and checks it against what was asked
 /// ([`EvalReport::check`]); errors name the file and the field.
-pub fn read_eval(path: &Path, asked: &[(u32, usize)], split: &str) -> Result<EvalReport, JsonError> {
+pub fn read_eval(path: &Path, asked: &[(u32, usize)], split: Split) -> Result<EvalReport, JsonError> {
     let text = std::fs::read_to_string(path).map_err(|source| JsonError::Read { path: path.into(), source })?;
     parse_eval(path, &text, asked, split)
 }
 
 /// [`read_eval`] on the text of `path`.
-pub fn parse_eval(path: &Path, text: &str, asked: &[(u32, usize)], split: &str) -> Result<EvalReport, JsonError> {
+pub fn parse_eval(path: &Path, text: &str, asked: &[(u32, usize)], split: Split) -> Result<EvalReport, JsonError> {
     let report: EvalReport = parse_json(path, text)?;
     report.check(asked, split).map_err(|(field, msg)| JsonError::Field { path: path.into(), field, msg })?;
     Ok(report)
@@ -392,7 +411,7 @@ mod tests {
 
     fn eval_err(text: &str, asked: &[(u32, usize)]) -> String {
         let path = Path::new("/run/task-01/eval-report.json");
-        match parse_eval(path, text, asked, "report") {
+        match parse_eval(path, text, asked, Split::Report) {
             Ok(r) => panic!("accepted: {r:?}"),
             Err(e) => e.to_string(),
         }
@@ -400,7 +419,7 @@ mod tests {
 
     #[test]
     fn an_eval_report_reads_as_asked_and_its_episode_is_placed_by_slot() {
-        let r = parse_eval(Path::new("e.json"), REPORT, &[(2, 0), (0, 1)], "report").unwrap();
+        let r = parse_eval(Path::new("e.json"), REPORT, &[(2, 0), (0, 1)], Split::Report).unwrap();
         assert_eq!(r.rates(), [0.5, 1.0]);
         assert_eq!(r.tasks[0].episodes.len(), 2);
         let t = r.trajectory().unwrap();

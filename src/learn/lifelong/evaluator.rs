@@ -10,26 +10,9 @@ use anyhow::{bail, Context};
 
 use super::config::EvalConfig;
 use super::Ctx;
-use crate::results::{self, EvalReport};
-
-/// Which fixed initial states an evaluation runs on.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
-pub enum Split {
-    /// The selection set: choosing a task's epoch.
-    Selection,
-    /// The report set: the success matrix after every task.
-    Report,
-}
+use crate::results::{self, EvalReport, Split};
 
 impl Split {
-    /// The evaluator's `--split` and the report's `split`.
-    pub fn name(self) -> &'static str {
-        match self {
-            Split::Selection => "selection",
-            Split::Report => "report",
-        }
-    }
-
     /// Episodes per task on this split.
     fn episodes(self, eval: &EvalConfig) -> usize {
         match self {
@@ -96,7 +79,7 @@ pub fn closed_loop(
         bail!("the evaluator {} failed ({status}) on {}", eval.program.display(), ckpt.display());
     }
     let text = std::fs::read_to_string(&out).with_context(|| format!("{}: cannot read", out.display()))?;
-    let report = results::parse_eval(&out, &text, &eval_tasks(tasks)?, split_name)?;
+    let report = results::parse_eval(&out, &text, &eval_tasks(tasks)?, split)?;
     let raw: serde_json::Value = serde_json::from_str(&text).with_context(|| format!("{}: not JSON", out.display()))?;
     let evaluation = Evaluation { report, raw };
     log(format!(
@@ -116,5 +99,5 @@ pub fn eval_tasks(tasks: &[(usize, usize)]) -> anyhow::Result<Vec<(u32, usize)>>
 /// The report evaluation the task folder `dir` holds (`eval-report.json`), checked
 /// against the tasks `seen`.
 pub fn read_report(dir: &Path, seen: &[(u32, usize)]) -> anyhow::Result<EvalReport> {
-    Ok(results::read_eval(&dir.join("eval-report.json"), seen, Split::Report.name())?)
+    Ok(results::read_eval(&dir.join("eval-report.json"), seen, Split::Report)?)
 }

@@ -5,7 +5,7 @@ use std::path::Path;
 use std::time::Instant;
 
 use super::config::{EvalConfig, Method};
-use super::evaluator::{closed_loop, Split};
+use super::evaluator::closed_loop;
 use super::experts::total_params;
 use super::rundir::{set_last, TaskFolder, TaskState};
 use super::select::{heldout_nll, Candidate, EpochSelector};
@@ -14,6 +14,7 @@ use super::Ctx;
 use crate::learn::checkpoint::{save_lifelong, Loaded, PolicyMeta};
 use crate::learn::data::{cache_batch, shuffle, Sample, TaskData};
 use crate::learn::train::{vars_by_name, Trainer};
+use crate::results::Split;
 use crate::rng::SplitMix64;
 
 /// Multitask: all tasks at once, full fine-tuning, the epoch chosen as for the lifelong

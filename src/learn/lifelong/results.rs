@@ -179,7 +179,7 @@ mod tests {
         EvalReport {
             format: EVAL_FORMAT.into(),
             suite: "libero_object".into(),
-            split: "report".into(),
+            split: crate::results::Split::Report,
             episodes_per_task: 4,
             tasks: (0..=k)
                 .map(|j| EvalTask { task_id: ids[j], slot: j, success_rate: rates[j], episodes: Vec::new() })

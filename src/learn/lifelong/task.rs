@@ -13,7 +13,7 @@ use super::activation::Activation;
 use super::baselines;
 use super::config::{EvalConfig, LifelongConfig, Method, Selection};
 use super::dmpel;
-use super::evaluator::{closed_loop, Split};
+use super::evaluator::closed_loop;
 use super::experts::{self, set_experts, total_params, Trainable};
 use super::rundir::{write_atomic, TaskFolder, TaskState};
 use super::select::{heldout_nll, Candidate, EpochSelector};
@@ -25,6 +25,7 @@ use crate::learn::ewc::Ewc;
 use crate::learn::l2m;
 use crate::learn::packnet::PackNet;
 use crate::learn::train::Trainer;
+use crate::results::Split;
 use crate::rng::SplitMix64;
 
 /// Samples of the training and held-out demos of a task.
