@@ -177,10 +177,7 @@ pub fn read_state(run: &Path, k: usize) -> anyhow::Result<TaskState> {
     Ok(serde_json::from_str::<TaskState>(&text)?)
 }
 
-/// Writes `text` to `path` through a temporary beside it.
+/// Writes `text` to `path` through the project's one atomic write ([`crate::atomic`]).
 pub fn write_atomic(path: &Path, text: &str) -> anyhow::Result<()> {
-    let tmp = path.with_extension("tmp");
-    std::fs::write(&tmp, text).with_context(|| format!("{}: cannot write", tmp.display()))?;
-    std::fs::rename(&tmp, path).with_context(|| format!("{}: cannot rename", path.display()))?;
-    Ok(())
+    crate::atomic::write_atomic(path, text.as_bytes()).with_context(|| format!("{}: cannot write", path.display()))
 }
