@@ -1,0 +1,191 @@
+//! CPU plumbing shared by the fused ops: the float types they run on, their inputs as
+//! contiguous slices, row sums, and the fixed partition of rows into parallel tasks.
+//!
+//! Determinism: every output row is computed by one task from its own input row, so the
+//! split between threads cannot change a bit. Sums over rows (layer norm's dγ, dβ) add
+//! per-task partials in task order, and the task size is a function of the row length
+//! only ([`rows_per_task`]), never of the thread count or of work stealing.
+
+use candle_core::{CpuStorage, DType, Layout, Result, Tensor, WithDType};
+use rayon::prelude::*;
+
+/// About this many elements per parallel task (a few tens of µs of work).
+const GRAIN: usize = 16 * 1024;
+
+/// The float types with fused CPU kernels.
+pub(super) trait Real: WithDType {
+    fn exp(self) -> Self;
+    fn sqrt(self) -> Self;
+    fn tanh(self) -> Self;
+}
+
+impl Real for f32 {
+    fn exp(self) -> Self {
+        f32::exp(self)
+    }
+    fn sqrt(self) -> Self {
+        f32::sqrt(self)
+    }
+    fn tanh(self) -> Self {
+        f32::tanh(self)
+    }
+}
+
+impl Real for f64 {
+    fn exp(self) -> Self {
+        f64::exp(self)
+    }
+    fn sqrt(self) -> Self {
+        f64::sqrt(self)
+    }
+    fn tanh(self) -> Self {
+        f64::tanh(self)
+    }
+}
+
+/// Whether the fused kernels take these tensors: all on the CPU, all f32 or all f64.
+/// Anything else (CUDA, Metal, half types) takes the composed form.
+pub(super) fn supported(ts: &[&Tensor]) -> bool {
+    let Some(first) = ts.first() else { return false };
+    let dtype = first.dtype();
+    matches!(dtype, DType::F32 | DType::F64) && ts.iter().all(|t| t.device().is_cpu() && t.dtype() == dtype)
+}
+
+/// The elements of a contiguous input (the public functions make every input contiguous
+/// before applying an op).
+pub(super) fn slice<'a, T: Real>(s: &'a CpuStorage, l: &Layout, op: &'static str) -> Result<&'a [T]> {
+    let Some((start, end)) = l.contiguous_offsets() else { candle_core::bail!("{op}: input is not contiguous") };
+    Ok(&T::cpu_storage_as_slice(s)?[start..end])
+}
+
+/// The last dimension of a layout (its row length); 1 for a scalar.
+pub(super) fn row_len(l: &Layout) -> usize {
+    l.dims().last().copied().unwrap_or(1)
+}
+
+/// Rows per parallel task for rows of `c` elements: about [`GRAIN`] elements, at least
+/// one row. Depends on `c` alone, so chunked row sums add in the same order everywhere.
+pub(super) fn rows_per_task(c: usize) -> usize {
+    (GRAIN / c.max(1)).max(1)
+}
+
+/// Fills `out` (rows of `c`) in parallel: `f(first_row, chunk)` writes whole rows of one
+/// task; the task's rows are `first_row..first_row + chunk.len() / c`.
+pub(super) fn for_rows<T: Real>(out: &mut [T], c: usize, f: impl Fn(usize, &mut [T]) + Sync) {
+    let rows = rows_per_task(c);
+    out.par_chunks_mut((rows * c).max(1)).enumerate().for_each(|(i, chunk)| f(i * rows, chunk));
+}
+
+/// Σ a, in eight interleaved partial sums (vectorisable; the order is fixed by the
+/// length alone).
+pub(super) fn sum<T: Real>(a: &[T]) -> T {
+    let mut acc = [T::zero(); 8];
+    let mut chunks = a.chunks_exact(8);
+    for ch in &mut chunks {
+        for (s, &v) in acc.iter_mut().zip(ch) {
+            *s += v;
+        }
+    }
+    let mut tail = T::zero();
+    for &v in chunks.remainder() {
+        tail += v;
+    }
+    fold8(acc) + tail
+}
+
+/// Σ a·b, in the same order as [`sum`].
+pub(super) fn dot<T: Real>(a: &[T], b: &[T]) -> T {
+    let mut acc = [T::zero(); 8];
+    let mut ca = a.chunks_exact(8);
+    let mut cb = b.chunks_exact(8);
+    for (x, y) in (&mut ca).zip(&mut cb) {
+        for ((s, &u), &v) in acc.iter_mut().zip(x).zip(y) {
+            *s += u * v;
+        }
+    }
+    let mut tail = T::zero();
+    for (&u, &v) in ca.remainder().iter().zip(cb.remainder()) {
+        tail += u * v;
+    }
+    fold8(acc) + tail
+}
+
+/// Σ (a − m)², in the same order as [`sum`].
+pub(super) fn sum_sq_dev<T: Real>(a: &[T], m: T) -> T {
+    let mut acc = [T::zero(); 8];
+    let mut chunks = a.chunks_exact(8);
+    for ch in &mut chunks {
+        for (s, &v) in acc.iter_mut().zip(ch) {
+            let d = v - m;
+            *s += d * d;
+        }
+    }
+    let mut tail = T::zero();
+    for &v in chunks.remainder() {
+        let d = v - m;
+        tail += d * d;
+    }
+    fold8(acc) + tail
+}
+
+/// The eight partial sums added pairwise.
+fn fold8<T: Real>(a: [T; 8]) -> T {
+    ((a[0] + a[4]) + (a[2] + a[6])) + ((a[1] + a[5]) + (a[3] + a[7]))
+}
+
+/// Test helpers shared by the fused ops' tests.
+#[cfg(test)]
+pub(super) mod testing {
+    use candle_core::{DType, Device, Tensor, Var};
+
+    use crate::rng::SplitMix64;
+
+    /// A seeded standard-normal tensor.
+    pub fn randn(seed: u64, shape: &[usize], dtype: DType) -> Tensor {
+        let t = SplitMix64::new(seed).normal_tensor(shape, DType::F64, &Device::Cpu).expect("randn");
+        t.to_dtype(dtype).expect("to_dtype")
+    }
+
+    pub fn var(seed: u64, shape: &[usize], dtype: DType) -> Var {
+        Var::from_tensor(&randn(seed, shape, dtype)).expect("var")
+    }
+
+    /// max |a − b| / max |b|: the normwise relative difference (0 when both vanish).
+    pub fn rel_diff(a: &Tensor, b: &Tensor) -> f64 {
+        assert_eq!(a.dims(), b.dims(), "shapes differ");
+        let f = |t: &Tensor| -> Vec<f64> {
+            t.to_dtype(DType::F64).and_then(|t| t.flatten_all()).and_then(|t| t.to_vec1()).expect("to_vec1")
+        };
+        let (a, b) = (f(a), f(b));
+        let num = a.iter().zip(&b).map(|(x, y)| (x - y).abs()).fold(0.0, f64::max);
+        let den = b.iter().map(|y| y.abs()).fold(0.0, f64::max);
+        assert!(num.is_finite(), "non-finite difference");
+        if den == 0.0 {
+            num
+        } else {
+            num / den
+        }
+    }
+
+    /// The bits of an f32 tensor, for bit-identity checks.
+    pub fn bits(t: &Tensor) -> Vec<u32> {
+        let v: Vec<f32> = t.flatten_all().and_then(|t| t.to_vec1()).expect("to_vec1");
+        v.iter().map(|x| x.to_bits()).collect()
+    }
+
+    /// Asserts that two runs' tensors (as [`bits`]) are bit-identical, naming how many
+    /// elements differ rather than printing them.
+    pub fn assert_same_bits(a: &[Vec<u32>], b: &[Vec<u32>], what: &str) {
+        assert_eq!(a.len(), b.len(), "{what}: tensor counts differ");
+        for (k, (x, y)) in a.iter().zip(b).enumerate() {
+            assert_eq!(x.len(), y.len(), "{what}: tensor {k} lengths differ");
+            let n = x.iter().zip(y).filter(|(p, q)| p != q).count();
+            assert!(n == 0, "{what}: tensor {k} differs in {n} of {} elements", x.len());
+        }
+    }
+
+    /// Runs `f` in a rayon pool of `threads` threads.
+    pub fn on_threads<R: Send>(threads: usize, f: impl FnOnce() -> R + Send) -> R {
+        rayon::ThreadPoolBuilder::new().num_threads(threads).build().expect("thread pool").install(f)
+    }
+}
