@@ -1,8 +1,9 @@
 //! Fused GELU (tanh form, PyTorch's `approximate="tanh"`) on the CPU, with its backward
-//! pass: y = 0.5·x·(1 + t), t = tanh(k·(x + 0.044715·x³)), k = sqrt(2/π);
-//! dy/dx = 0.5·(1 + t) + 0.5·x·(1 − t²)·k·(1 + 3·0.044715·x²). Element-wise, in
-//! parallel blocks: bit-identical on any thread count. The forward does the composed
-//! form's arithmetic in the same order.
+//! pass: y = 0.5·x·(1 + tanh u), u = k·(x + 0.044715·x³), k = sqrt(2/π), computed as
+//! y = x·s with s = 0.5·(1 + tanh u) = 1 / (1 + e^(−2u)) (one `exp`, about 4× cheaper
+//! than `tanh` here, and no cancellation where tanh u ≈ −1);
+//! dy/dx = s + x·2s(1 − s)·k·(1 + 3·0.044715·x²). Element-wise, in parallel blocks:
+//! bit-identical on any thread count.
 
 use candle_core::backend::BackendStorage;
 use candle_core::{CpuStorage, CustomOp1, CustomOp2, Layout, Result, Shape, Tensor};
@@ -25,12 +26,12 @@ struct Gelu;
 impl Gelu {
     fn fwd<T: Real>(s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
         let x = slice::<T>(s, l, "gelu")?;
-        let (a, k, half, one) = (T::from_f64(A), T::from_f64(k()), T::from_f64(0.5), T::one());
+        let (a, m2k, one) = (T::from_f64(A), T::from_f64(-2.0 * k()), T::one());
         let mut y = vec![T::zero(); x.len()];
         for_rows(&mut y, 1, |i0, out| {
             for (o, &v) in out.iter_mut().zip(&x[i0..]) {
-                let t = ((v * v * v * a + v) * k).tanh();
-                *o = (t + one) * v * half;
+                let s = one / (one + ((v * v * v * a + v) * m2k).exp());
+                *o = v * s;
             }
         });
         Ok((T::to_cpu_storage_owned(y), l.shape().clone()))
@@ -65,15 +66,22 @@ impl GeluBwd {
         }
         let x = slice::<T>(sx, lx, "gelu backward")?;
         let g = slice::<T>(sg, lg, "gelu backward")?;
-        let (a, a3, k, half, one) =
-            (T::from_f64(A), T::from_f64(3.0 * A), T::from_f64(k()), T::from_f64(0.5), T::one());
+        let (a, a3, k, m2k, two, one) = (
+            T::from_f64(A),
+            T::from_f64(3.0 * A),
+            T::from_f64(k()),
+            T::from_f64(-2.0 * k()),
+            T::from_f64(2.0),
+            T::one(),
+        );
         let mut dx = vec![T::zero(); x.len()];
         for_rows(&mut dx, 1, |i0, out| {
             for ((d, &v), &gv) in out.iter_mut().zip(&x[i0..]).zip(&g[i0..]) {
+                // ds/du = 2s(1 − s)
                 let v2 = v * v;
-                let t = ((v2 * v * a + v) * k).tanh();
-                let dt = (one - t * t) * k * (one + a3 * v2);
-                *d = gv * half * (one + t + v * dt);
+                let s = one / (one + ((v2 * v * a + v) * m2k).exp());
+                let du = k * (one + a3 * v2);
+                *d = gv * (s + v * two * s * (one - s) * du);
             }
         });
         Ok((T::to_cpu_storage_owned(dx), lx.shape().clone()))
@@ -120,6 +128,23 @@ mod tests {
                 assert!(d < tol, "{shape:?} {dtype:?}: forward differs by {d:e}");
             }
         }
+    }
+
+    /// Large |x|: e^(−2u) overflows to inf or underflows to 0, and y, dy/dx stay finite
+    /// (−0 and 0 below, x and 1 above).
+    #[test]
+    fn extreme_inputs_stay_finite() {
+        let vals = [-1e4f32, -100.0, -20.0, -5.0, 0.0, 5.0, 20.0, 100.0, 1e4];
+        let x = Var::from_tensor(&Tensor::new(&vals, &Device::Cpu).expect("x")).expect("var");
+        let w = Tensor::ones(vals.len(), DType::F32, &Device::Cpu).expect("w");
+        let y: Vec<f32> = fused(&x).and_then(|t| t.to_vec1()).expect("fused");
+        let r: Vec<f32> = reference(&x).and_then(|t| t.to_vec1()).expect("reference");
+        let d: Vec<f32> = grad(fused, &x, &w).to_vec1().expect("grad");
+        for i in 0..vals.len() {
+            assert!(y[i].is_finite() && d[i].is_finite(), "x = {}: y {} dy/dx {}", vals[i], y[i], d[i]);
+            assert!((y[i] - r[i]).abs() <= 1e-6 * r[i].abs().max(1.0), "x = {}: {} vs {}", vals[i], y[i], r[i]);
+        }
+        assert_eq!((y[0], d[0], y[8], d[8]), (0.0, 0.0, 1e4, 1.0));
     }
 
     #[test]

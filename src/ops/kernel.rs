@@ -16,7 +16,6 @@ const GRAIN: usize = 16 * 1024;
 pub(super) trait Real: WithDType {
     fn exp(self) -> Self;
     fn sqrt(self) -> Self;
-    fn tanh(self) -> Self;
 }
 
 impl Real for f32 {
@@ -26,9 +25,6 @@ impl Real for f32 {
     fn sqrt(self) -> Self {
         f32::sqrt(self)
     }
-    fn tanh(self) -> Self {
-        f32::tanh(self)
-    }
 }
 
 impl Real for f64 {
@@ -37,9 +33,6 @@ impl Real for f64 {
     }
     fn sqrt(self) -> Self {
         f64::sqrt(self)
-    }
-    fn tanh(self) -> Self {
-        f64::tanh(self)
     }
 }
 
