@@ -107,7 +107,7 @@ mod tests {
     use candle_core::{DType, Device, Tensor, Var};
 
     use super::super::gelu_composed as reference;
-    use super::super::kernel::testing::{assert_same_bits, bits, on_threads, randn, rel_diff, var};
+    use super::super::kernel::testing::{assert_same_bits, bits, on_threads, randn, rel_diff, time, var};
     use super::gelu as fused;
 
     const SHAPES: [&[usize]; 5] = [&[7], &[3, 5], &[2, 3, 17], &[32, 10, 1024], &[1]];
@@ -189,5 +189,32 @@ mod tests {
         let first = on_threads(1, run);
         assert_same_bits(&first, &on_threads(4, run), "1 vs 4 threads");
         assert_same_bits(&first, &run(), "rerun");
+    }
+
+    /// As softmax's timing; the shapes of the `paper` preset's MLP and head.
+    #[test]
+    #[ignore = "timing, run by hand"]
+    fn timing() -> candle_core::Result<()> {
+        for shape in [[32, 40, 1024], [32, 10, 256]] {
+            let (x, w) = (var(1, &shape, DType::F32), randn(2, &shape, DType::F32));
+            println!("{shape:?}");
+            time("gelu composed fwd+bwd", 10, || {
+                grad(reference, &x, &w);
+                Ok(())
+            })?;
+            time("gelu fused fwd+bwd", 10, || {
+                grad(fused, &x, &w);
+                Ok(())
+            })?;
+            time("gelu bwd, composed ops", 10, || {
+                let (k, x) = ((2.0 / std::f64::consts::PI).sqrt(), x.as_tensor());
+                let x2 = x.sqr()?;
+                let t = (((&x2 * x)? * 0.044715)? + x)?.affine(k, 0.0)?.tanh()?;
+                let dt = ((t.sqr()?.neg()? + 1.0)? * x2.affine(3.0 * 0.044715 * k, k)?)?;
+                ((((t + 1.0)? + (x * dt)?)? * 0.5)? * &w).map(drop)
+            })?;
+            time("gelu bwd, fused op", 10, || x.apply_op2_no_bwd(&w, &super::GeluBwd).map(drop))?;
+        }
+        Ok(())
     }
 }

@@ -181,4 +181,18 @@ pub(super) mod testing {
     pub fn on_threads<R: Send>(threads: usize, f: impl FnOnce() -> R + Send) -> R {
         rayon::ThreadPoolBuilder::new().num_threads(threads).build().expect("thread pool").install(f)
     }
+
+    /// Prints the best of `reps` timings of `f` (after one warm-up call), for the
+    /// ignored timing tests.
+    pub fn time(label: &str, reps: usize, mut f: impl FnMut() -> candle_core::Result<()>) -> candle_core::Result<()> {
+        f()?;
+        let mut best = f64::INFINITY;
+        for _ in 0..reps {
+            let t = std::time::Instant::now();
+            f()?;
+            best = best.min(t.elapsed().as_secs_f64());
+        }
+        println!("{label:36} {:8.3} ms", best * 1e3);
+        Ok(())
+    }
 }

@@ -224,9 +224,9 @@ impl CustomOp3 for LayerNormBwd {
 
 #[cfg(test)]
 mod tests {
-    use candle_core::{DType, Device, Tensor, Var};
+    use candle_core::{DType, Device, Tensor, Var, D};
 
-    use super::super::kernel::testing::{assert_same_bits, bits, on_threads, randn, rel_diff};
+    use super::super::kernel::testing::{assert_same_bits, bits, on_threads, randn, rel_diff, time};
     use super::super::layer_norm_composed as reference;
     use super::layer_norm as fused;
 
@@ -356,5 +356,46 @@ mod tests {
         assert_same_bits(&first, &on_threads(4, run), "1 vs 4 threads");
         assert_same_bits(&first, &on_threads(3, run), "1 vs 3 threads");
         assert_same_bits(&first, &run(), "rerun");
+    }
+
+    /// As softmax's timing; the `paper` (C 768) and `cpu` (C 64) presets' rows, with
+    /// frozen and trained gamma and beta.
+    #[test]
+    #[ignore = "timing, run by hand"]
+    fn timing() -> candle_core::Result<()> {
+        for (shape, frozen) in [([32, 40, 768], true), ([32, 40, 768], false), ([32, 40, 64], false)] {
+            let (x, g, b) = inputs(1, &shape, DType::F32);
+            let w = randn(2, &shape, DType::F32);
+            println!("{shape:?}, frozen gamma and beta: {frozen}");
+            let (g, b) = if frozen {
+                (g.as_detached_tensor(), b.as_detached_tensor())
+            } else {
+                (g.as_tensor().clone(), b.as_tensor().clone())
+            };
+            let x = x.as_tensor();
+            let run = |f: LnFn| (f(x, &g, &b, EPS)? * &w)?.sum_all()?.backward().map(drop);
+            time("layer_norm composed fwd+bwd", 10, || run(reference))?;
+            time("layer_norm fused fwd+bwd", 10, || run(fused))?;
+            time("layer_norm bwd, composed ops", 10, || {
+                let xc = x.broadcast_sub(&x.mean_keepdim(D::Minus1)?)?;
+                let rstd = (xc.sqr()?.mean_keepdim(D::Minus1)? + EPS)?.sqrt()?.recip()?;
+                let xh = xc.broadcast_mul(&rstd)?;
+                let gg = w.broadcast_mul(&g)?;
+                let m = (&gg * &xh)?.mean_keepdim(D::Minus1)?;
+                let _dx = gg
+                    .broadcast_sub(&gg.mean_keepdim(D::Minus1)?)?
+                    .sub(&xh.broadcast_mul(&m)?)?
+                    .broadcast_mul(&rstd)?;
+                if !frozen {
+                    let c = shape[2];
+                    let _dg = (&w * &xh)?.reshape(((), c))?.sum(0)?;
+                    let _db = w.reshape(((), c))?.sum(0)?;
+                }
+                Ok(())
+            })?;
+            let op = super::LayerNormBwd { eps: EPS, params: !frozen };
+            time("layer_norm bwd, fused op", 10, || x.apply_op3_no_bwd(&g, &w, &op).map(drop))?;
+        }
+        Ok(())
     }
 }

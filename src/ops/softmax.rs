@@ -102,9 +102,9 @@ impl CustomOp2 for SoftmaxBwd {
 
 #[cfg(test)]
 mod tests {
-    use candle_core::{DType, Device, Tensor, Var};
+    use candle_core::{DType, Device, Tensor, Var, D};
 
-    use super::super::kernel::testing::{assert_same_bits, bits, on_threads, randn, rel_diff, var};
+    use super::super::kernel::testing::{assert_same_bits, bits, on_threads, randn, rel_diff, time, var};
     use super::super::softmax_composed as reference;
     use super::softmax_last_dim as fused;
 
@@ -192,5 +192,29 @@ mod tests {
         assert_same_bits(&first, &on_threads(4, run), "1 vs 4 threads");
         assert_same_bits(&first, &on_threads(3, run), "1 vs 3 threads");
         assert_same_bits(&first, &run(), "rerun");
+    }
+
+    /// Composed vs fused forward+backward through candle's autograd (the loss and the
+    /// gradient bookkeeping included), and the backward alone: composed tensor ops vs
+    /// the fused op. The attention's shape in the `paper` preset, (B, H, L, L).
+    #[test]
+    #[ignore = "timing, run by hand"]
+    fn timing() -> candle_core::Result<()> {
+        let shape = [32, 8, 40, 40];
+        let (x, w) = (var(1, &shape, DType::F32), randn(2, &shape, DType::F32));
+        time("softmax composed fwd+bwd", 10, || {
+            grad(reference, &x, &w);
+            Ok(())
+        })?;
+        time("softmax fused fwd+bwd", 10, || {
+            grad(fused, &x, &w);
+            Ok(())
+        })?;
+        let y = fused(&x)?;
+        time("softmax bwd, composed ops", 10, || {
+            let s = (&w * &y)?.sum_keepdim(D::Minus1)?;
+            (&y * w.broadcast_sub(&s)?).map(drop)
+        })?;
+        time("softmax bwd, fused op", 10, || y.apply_op2_no_bwd(&w, &super::SoftmaxBwd).map(drop))
     }
 }
