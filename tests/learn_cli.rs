@@ -354,7 +354,7 @@ fn multitask_is_bit_identical_across_processes_when_clipping_fires() {
 }
 
 /// PackNet: every task trains only still-free weights and owns a quarter of them after
-/// pruning; biases and norms stay pretrained; task i sees, in any later checkpoint, the
+/// pruning; biases and norms train with the first task and are fixed after it; task i sees, in any later checkpoint, the
 /// weights it had after its own task, bit for bit (also through the runtime, by slot);
 /// the masks are counted in storage; `--resume` ends where an uninterrupted run ends.
 #[test]
@@ -369,11 +369,13 @@ fn packnet_packs_tasks_into_disjoint_weights() {
     let ck: Vec<HashMap<String, Tensor>> =
         (0..3).map(|k| tensors(&run.join(format!("task-{k:02}")), "policy.safetensors")).collect();
     assert!(!ck[2].keys().any(|n| n.contains(".experts.") || n.starts_with("router.")));
-    for (name, t) in &ck[2] {
-        if t.rank() == 1 {
-            assert!(same(t, &pre[name]), "{name} (rank 1) changed");
-        }
+    // the shared parameters (rank 1): trained by task 0 only
+    let shared: Vec<&String> = ck[0].iter().filter(|(_, t)| t.rank() < 2).map(|(n, _)| n).collect();
+    assert!(shared.iter().any(|n| !same(&ck[0][*n], &pre[*n])), "task 0 trained no bias or norm");
+    for n in &shared {
+        assert!(same(&ck[1][*n], &ck[0][*n]) && same(&ck[2][*n], &ck[0][*n]), "{n} (rank 1) changed after task 0");
     }
+    let shared_elems: usize = shared.iter().map(|n| ck[0][*n].elem_count()).sum();
     let (meta, loaded) = load_lifelong(&run.join("task-02"), &Device::Cpu).expect("load");
     let masks: Vec<PathBuf> = (0..3).map(|k| run.join("packnet").join(format!("mask-{k:02}.bin"))).collect();
     let canon: Vec<PathBuf> = masks.iter().map(|m| std::fs::canonicalize(m).expect("mask file")).collect();
@@ -398,7 +400,7 @@ fn packnet_packs_tasks_into_disjoint_weights() {
         .iter()
         .map(|v| v.as_u64().expect("n") as usize)
         .collect();
-    assert_eq!(trainable, [n, n - owned[0], n - owned[0] - owned[1]]);
+    assert_eq!(trainable, [n + shared_elems, n - owned[0], n - owned[0] - owned[1]]);
     // storage: one bit-packed file per task
     let bytes = std::fs::metadata(&masks[0]).expect("mask").len() as usize;
     assert!(bytes < n / 8 + 4096, "{bytes} bytes for {n} elements");

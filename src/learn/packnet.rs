@@ -7,9 +7,11 @@
 //!   elements become task K's, the other free ones are set to 0 and stay free for later
 //!   tasks; the kept set is then retrained briefly (every other element fixed) and frozen.
 //! - Masked tensors are the policy's tensors of rank ≥ 2 (weight matrices, position and
-//!   token-kind embeddings). Biases and norm parameters (rank 1) keep the pretrained
-//!   values: every task shares them, so no mask can give them to one (PackNet's
-//!   `train_bias = train_bn = False`).
+//!   token-kind embeddings). Biases and norm parameters (rank 1) are shared by every
+//!   task, so no mask can give them to one: [`Shared`] says who trains them. By default
+//!   the first task does, with its weights (PackNet trains the whole network on its
+//!   first task), and they are fixed from then on; `Shared::Frozen` keeps the
+//!   pretrained values (`train_bias = train_bn = False` throughout).
 //! - Task i is evaluated with the elements owned by tasks ≤ i, every other element 0
 //!   ([`SlotWeights`]): PackNet needs the task id at evaluation, like TAIL. A checkpoint
 //!   of the task in training (an epoch before its pruning, slot = the number of masks)
@@ -53,6 +55,33 @@ pub fn masked_vars(vm: &VarMap) -> Result<Vec<(String, Var)>> {
     let data = vm.data().lock().map_err(|_| shape_err("packnet", "var map lock poisoned"))?;
     let mut v: Vec<(String, Var)> =
         data.iter().filter(|(_, v)| v.rank() >= 2).map(|(n, v)| (n.clone(), v.clone())).collect();
+    v.sort_by(|a, b| a.0.cmp(&b.0));
+    Ok(v)
+}
+
+/// Who trains the parameters no mask splits (rank < 2: biases, norm gains and shifts),
+/// which every task shares.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "kebab-case")]
+pub enum Shared {
+    /// The first task, with its free weights and in its retraining; fixed after it.
+    FirstTask,
+    /// No task: they keep the pretrained values.
+    Frozen,
+}
+
+impl Shared {
+    /// Whether the task at position `slot` trains the shared parameters.
+    pub fn trains(self, slot: usize) -> bool {
+        self == Shared::FirstTask && slot == 0
+    }
+}
+
+/// The parameters every task shares: every var of `vm` of rank < 2, sorted by name.
+pub fn shared_vars(vm: &VarMap) -> Result<Vec<(String, Var)>> {
+    let data = vm.data().lock().map_err(|_| shape_err("packnet", "var map lock poisoned"))?;
+    let mut v: Vec<(String, Var)> =
+        data.iter().filter(|(_, v)| v.rank() < 2).map(|(n, v)| (n.clone(), v.clone())).collect();
     v.sort_by(|a, b| a.0.cmp(&b.0));
     Ok(v)
 }

@@ -127,7 +127,12 @@ pub fn packnet_task(
     let named = packnet::masked_vars(&st.varmap)?;
     let kept = p.prune(&named, ctx.cfg.packnet_keep)?;
     let masks = p.element_masks(&named, Trains::Owned(slot))?;
-    ts.retrain_loss = packnet_retrain(ctx, st, masks, train, refs, slots, seed)?;
+    let shared: Vec<Var> = if ctx.cfg.packnet_shared.trains(slot) {
+        packnet::shared_vars(&st.varmap)?.into_iter().map(|(_, v)| v).collect()
+    } else {
+        Vec::new()
+    };
+    ts.retrain_loss = packnet_retrain(ctx, st, masks, shared, train, refs, slots, seed)?;
     p.write_task(slot, &packnet::mask_path(ctx.run, slot))?;
     let run = std::fs::canonicalize(ctx.run)?;
     meta.packnet_masks = (0..=slot).map(|k| packnet::mask_path(&run, k)).collect();
@@ -143,11 +148,14 @@ pub fn packnet_task(
 }
 
 /// PackNet's retraining after pruning: `packnet_retrain_epochs` passes over the task's
-/// training windows, only the kept elements (`masks`) moving. Mean loss per epoch.
+/// training windows, only the kept elements (`masks`) and the `shared` vars (the first
+/// task's) moving. Mean loss per epoch.
+#[allow(clippy::too_many_arguments)]
 fn packnet_retrain(
     ctx: &Ctx,
     st: &Loaded,
     masks: Vec<ElementMask>,
+    shared: Vec<Var>,
     train: &[Sample],
     refs: &[&TaskData],
     slots: &[usize],
@@ -158,7 +166,7 @@ fn packnet_retrain(
     if epochs == 0 || train.is_empty() {
         return Ok(Vec::new());
     }
-    let vars: Vec<Var> = masks.iter().map(|m| m.var().clone()).collect();
+    let vars: Vec<Var> = masks.iter().map(|m| m.var().clone()).chain(shared).collect();
     let per_epoch = train.len().div_ceil(cfg.batch);
     let mut trainer = Trainer::new(vars, cfg.optim.clone(), per_epoch * epochs)?.with_masks(masks)?;
     let mut order = train.to_vec();

@@ -139,6 +139,11 @@ pub struct LifelongConfig {
     #[serde(default = "default_packnet_retrain_epochs")]
     #[arg(long, default_value_t = LifelongConfig::DEFAULT_PACKNET_RETRAIN_EPOCHS)]
     pub packnet_retrain_epochs: usize,
+    /// PackNet: who trains the biases and norms, which every task shares (no mask splits
+    /// them)
+    #[serde(default = "default_packnet_shared")]
+    #[arg(long, value_enum, default_value_t = LifelongConfig::DEFAULT_PACKNET_SHARED)]
+    pub packnet_shared: packnet::Shared,
     /// The tap path: the image tower's blocks from N on train with experts on q and v,
     /// from caches computed with `cache-embeddings --tap-block N`
     #[serde(default)]
@@ -184,6 +189,7 @@ impl LifelongConfig {
     pub const DEFAULT_EWC_LAMBDA: f64 = 5e4;
     pub const DEFAULT_PACKNET_KEEP: f64 = packnet::KEEP;
     pub const DEFAULT_PACKNET_RETRAIN_EPOCHS: usize = 2;
+    pub const DEFAULT_PACKNET_SHARED: packnet::Shared = packnet::Shared::FirstTask;
     pub const DEFAULT_SEED: u64 = 0;
 
     /// `method` with every default.
@@ -209,6 +215,7 @@ impl LifelongConfig {
             ewc_lambda: Self::DEFAULT_EWC_LAMBDA,
             packnet_keep: Self::DEFAULT_PACKNET_KEEP,
             packnet_retrain_epochs: Self::DEFAULT_PACKNET_RETRAIN_EPOCHS,
+            packnet_shared: Self::DEFAULT_PACKNET_SHARED,
             tap_block: None,
             seed: Self::DEFAULT_SEED,
             eval: None,
@@ -231,4 +238,10 @@ fn default_packnet_keep() -> f64 {
 
 fn default_packnet_retrain_epochs() -> usize {
     LifelongConfig::DEFAULT_PACKNET_RETRAIN_EPOCHS
+}
+
+/// Runs recorded before `packnet_shared` existed kept the shared parameters pretrained,
+/// so an older `run.json` resumes as it ran (not the command line's default).
+fn default_packnet_shared() -> packnet::Shared {
+    packnet::Shared::Frozen
 }

@@ -103,8 +103,14 @@ pub struct Trainable {
 }
 
 /// The trainable vars of the task at position `slot` (PackNet: only the free elements
-/// of its masked tensors).
-pub fn trainable(method: Method, st: &mut Loaded, pack: Option<&PackNet>, slot: usize) -> anyhow::Result<Trainable> {
+/// of its masked tensors, and the shared parameters when `shared` gives them to this task).
+pub fn trainable(
+    method: Method,
+    st: &mut Loaded,
+    pack: Option<&PackNet>,
+    shared: packnet::Shared,
+    slot: usize,
+) -> anyhow::Result<Trainable> {
     let mut vars: Vec<Var> = Vec::new();
     let base = named_base(st, method.base_groups())?;
     let mut masks: Vec<ElementMask> = Vec::new();
@@ -115,6 +121,9 @@ pub fn trainable(method: Method, st: &mut Loaded, pack: Option<&PackNet>, slot: 
         let named = packnet::masked_vars(&st.varmap)?;
         masks = p.element_masks(&named, Trains::Free)?;
         vars.extend(named.into_iter().map(|(_, v)| v));
+        if shared.trains(slot) {
+            vars.extend(packnet::shared_vars(&st.varmap)?.into_iter().map(|(_, v)| v));
+        }
     } else {
         vars.extend(base.iter().map(|(_, v)| v.clone()));
     }
@@ -129,7 +138,10 @@ pub fn trainable(method: Method, st: &mut Loaded, pack: Option<&PackNet>, slot: 
     let count: usize = if masks.is_empty() {
         vars.iter().chain(&router).map(|v| v.elem_count()).sum()
     } else {
+        let masked: Vec<_> = masks.iter().map(|m| m.var().as_tensor().id()).collect();
+        let whole: usize = vars.iter().filter(|v| !masked.contains(&v.as_tensor().id())).map(|v| v.elem_count()).sum();
         masks.iter().map(ElementMask::count).sum::<candle_core::Result<usize>>()?
+            + whole
             + router.iter().map(|v| v.elem_count()).sum::<usize>()
     };
     Ok(Trainable { vars, router, masks, base, count })

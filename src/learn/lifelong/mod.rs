@@ -14,7 +14,7 @@
 //! | `tail-paper` | TAIL as the paper defines it: a new LoRA set per task in vision, text, temporal, and a full copy of state, fusion, head per task ([`super::tail`]) | one-hot at the task |
 //! | `iscil` | as `tail` (a LoRA set per task, one-hot at the task), then 20 K-means prototypes of the task's context embeddings ([`super::iscil`]) | one-hot at the skill of the nearest prototype (no task id) |
 //! | `l2m` | a pool of 30 rank-8 LoRA modulators in vision and temporal and their keys, all of them on every task ([`super::l2m`]) | one-hot at the modulator whose key is most similar to the state-token query (no task id) |
-//! | `packnet` | the still-free elements of every weight matrix; then 25% of them kept, retrained, frozen ([`super::packnet`]); task i evaluated with the elements of tasks ≤ i | – |
+//! | `packnet` | the still-free elements of every weight matrix (first task: also the biases and norms, fixed after it); then 25% of them kept, retrained, frozen ([`super::packnet`]); task i evaluated with the elements of tasks ≤ i | – |
 //! | `multitask` | every base weight, all tasks at once (the upper bound) | – |
 //!
 //! Resumption is per task: a run's `last` names the newest finished task folder; every

@@ -72,7 +72,7 @@ pub fn learn_task(
         0
     };
     // 3. trainable vars, the trainer and the task's random streams
-    let tr = experts::trainable(method, &mut st, pack.as_ref(), slot)?;
+    let tr = experts::trainable(method, &mut st, pack.as_ref(), cfg.packnet_shared, slot)?;
     let trainable = tr.count;
     let per_epoch = train.len().div_ceil(cfg.batch);
     let router_scale = cfg.router_lr.map_or(1.0, |lr| lr / cfg.optim.lr);
