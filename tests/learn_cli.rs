@@ -1276,3 +1276,99 @@ fn closed_loop_run_in_another_order_reaches_the_report() {
     let log = read_json(&run.join("task-01").join("eval-selection.json"));
     assert_eq!(log[0]["result"]["policy"].as_str().map(|p| p.contains("epoch-01")), Some(true), "{log}");
 }
+
+/// Issue 13, gate 1: demos with `obs/object_poses` (two objects, the basket fixed):
+/// `probe --object goal --object basket_1` finds each file's columns by name (the goal
+/// object from the BDDL goal), an unknown object is an error naming the file and the
+/// objects there; `pretrain --state-loss` trains the encoders differently and saves
+/// exactly the tensors a plain pretraining saves (its heads are not kept).
+#[test]
+fn probe_objects_and_pretraining_state_loss() {
+    let root = tempfile::tempdir().expect("tempdir").keep();
+    let (demos, prepared) = (root.join("demos"), root.join("prepared"));
+    std::fs::create_dir_all(&demos).expect("mkdir");
+    let mut tasks = Vec::new();
+    for k in 0..2 {
+        let mut f = libero_fixture(3, 16, 32);
+        for (name, a) in &mut f.data_attrs {
+            if name == "env_args" {
+                *a = A::Str(r#"{"type": 1, "env_kwargs": {"control_freq": 20}, "object_poses": {"layout": "xyz wxyz", "objects": ["basket_1", "ketchup_1"]}}"#.into());
+            }
+        }
+        for (d, demo) in f.demos.iter_mut().enumerate() {
+            let n = demo.arrays[0].1.shape[0];
+            // the ketchup moves with the frame index, the basket stays put
+            let v: Vec<f64> = (0..n)
+                .flat_map(|s| {
+                    let x = 0.01 * (s as f64) + 0.1 * (k + d) as f64;
+                    [0.0, 0.26, 0.0, 1.0, 0.0, 0.0, 0.0, x, -0.5 * x, 0.02 + x, 1.0, 0.0, 0.0, 0.0]
+                })
+                .collect();
+            demo.arrays.push((
+                "obs/object_poses".into(),
+                Array::new(DType::Float64, vec![n, 14], bytemuck::cast_slice(&v).to_vec()),
+            ));
+        }
+        let stem = format!("task_{k}_demo");
+        f.write(&demos.join(format!("{stem}.hdf5")));
+        tasks.push(serde_json::json!({"task_id": k, "name": format!("task_{k}"),
+            "prepared": format!("prepared/{stem}.mcap"), "cache": format!("caches/{stem}.clip.mcap")}));
+    }
+    ok(&common::run(&["convert", s(&demos), "-o", s(&prepared)]), "convert");
+    let manifest = root.join("suite.json");
+    let m = serde_json::json!({"format": "dmpel.suite", "suite": "libero_object", "tasks": tasks});
+    std::fs::write(&manifest, serde_json::to_string_pretty(&m).expect("json")).expect("write manifest");
+    let pre = |dir: &Path, w: &str| {
+        let o = learn(&[
+            "pretrain",
+            "--manifest",
+            s(&manifest),
+            "--epochs",
+            "1",
+            "--lr",
+            "1e-3",
+            "--state-loss",
+            w,
+            "--shift",
+            "2",
+            "-o",
+            s(dir),
+        ]);
+        ok(&o, "pretrain");
+        o
+    };
+    let (plain, with) = (root.join("plain"), root.join("state"));
+    pre(&plain, "0");
+    let o = pre(&with, "1");
+    assert!(common::stderr(&o).contains("state loss weight 1, targets per task 11, 11"), "{}", common::stderr(&o));
+    let state = read_json(&with.join("state.json"));
+    let mse = state["state_mse"].as_array().expect("state_mse");
+    assert!(mse.len() == 1 && mse[0].as_f64().is_some_and(f64::is_finite), "{state}");
+    let (a, b) = (tensors(&plain, "model.safetensors"), tensors(&with, "model.safetensors"));
+    let mut names: Vec<_> = a.keys().collect();
+    names.sort();
+    let mut names_b: Vec<_> = b.keys().collect();
+    names_b.sort();
+    assert_eq!(names, names_b, "the state heads are not saved");
+    let key = a.keys().find(|k| k.contains("encoders.clip.vision")).expect("a vision tensor");
+    assert!(!same(&a[key], &b[key]), "the state loss reaches the image tower ({key})");
+    let bad = learn(&["pretrain", "--manifest", s(&manifest), "--state-loss=-1", "-o", s(&root.join("bad"))]);
+    assert!(!bad.status.success() && common::stderr(&bad).contains("--state-loss"), "{}", common::stderr(&bad));
+
+    let caches = root.join("caches");
+    ok(&common::run(&["cache-embeddings", "--weights", s(&with), "--cache-dir", s(&caches), s(&prepared)]), "cache");
+    let out = root.join("probe.json");
+    let o = learn(&["probe", "--manifest", s(&manifest), "--object", "goal", "--object", "basket_1", "-o", s(&out)]);
+    ok(&o, "probe --object");
+    let v = read_json(&out);
+    let t = v["targets"].as_array().expect("targets");
+    let keys: Vec<&str> = t.iter().map(|t| t["key"].as_str().expect("k")).collect();
+    assert_eq!(keys, ["obs/ee_pos", "obs/gripper_states", "object:goal", "object:basket_1"]);
+    // the goal (ketchup_1, the second object) moves: its R² is defined; the basket is constant: none
+    assert!(t[2]["r2"].as_array().expect("r2").iter().all(|x| x.is_f64()), "{}", t[2]);
+    assert!(t[3]["r2"].as_array().expect("r2").iter().all(|x| x.is_null()), "{}", t[3]);
+    let o = learn(&["probe", "--manifest", s(&manifest), "--object", "bowl_1", "-o", s(&out)]);
+    let err = common::stderr(&o);
+    assert!(!o.status.success() && err.contains("task_0_demo.mcap") && err.contains("bowl_1"), "{err}");
+    assert!(err.contains("basket_1, ketchup_1"), "{err}");
+}

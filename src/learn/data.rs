@@ -391,6 +391,17 @@ pub struct FrameBatch {
     pub mask: Tensor,
     pub tasks: Vec<usize>,
     pub windows: usize,
+    /// Where `frames`' rows come from, in their order.
+    pub spans: Vec<FrameSpan>,
+}
+
+/// Consecutive frames `first..end` of one episode of one task, as a [`FrameBatch`] holds them.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct FrameSpan {
+    pub task: usize,
+    pub episode: usize,
+    pub first: usize,
+    pub end: usize,
 }
 
 /// Run anchors: window starts 0, run, 2·run, … of every episode.
@@ -414,6 +425,7 @@ pub fn frame_batch(
     let (mut joint, mut gripper, mut actions, mut mask, mut gather, mut which) =
         (vec![], vec![], vec![], vec![], vec![], vec![]);
     let mut unique = 0usize;
+    let mut spans = Vec::with_capacity(anchors.len());
     for a in anchors {
         let task = &tasks[a.task];
         let ep = &task.episodes[a.episode];
@@ -435,6 +447,7 @@ pub fn frame_batch(
             which.push(a.task);
         }
         unique += end - first;
+        spans.push(FrameSpan { task: a.task, episode: a.episode, first, end });
     }
     let b = which.len();
     Ok(FrameBatch {
@@ -447,5 +460,6 @@ pub fn frame_batch(
         mask: Tensor::from_vec(mask, (b, t), device)?,
         tasks: which,
         windows: b,
+        spans,
     })
 }

@@ -11,6 +11,7 @@
 //! central finite differences.
 
 pub mod attention;
+pub mod augment;
 pub mod checkpoint;
 pub mod coefficients;
 pub mod data;
@@ -28,11 +29,13 @@ pub mod normalize;
 pub mod packnet;
 pub mod policy;
 pub mod pretrain;
+pub mod privileged;
 pub mod probe;
 pub mod render;
 pub mod replay;
 pub mod router;
 pub mod runtime;
+pub mod scene;
 pub mod schedule;
 pub mod tail;
 pub mod tap;

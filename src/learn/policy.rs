@@ -180,6 +180,14 @@ impl PolicyConfig {
     /// that pretraining, three lifelong methods and closed-loop evaluation fit about an
     /// hour on two CPU cores. Ranks stay at the paper's (8 in CLIP blocks, 16 elsewhere,
     /// capped by the layer's width).
+    /// [`PolicyConfig::cpu`] with 8-pixel patches in the image tower.
+    pub fn cpu_fine(cameras: Vec<String>) -> Self {
+        let mut c = Self::cpu(cameras);
+        c.preset = "cpu-fine".into();
+        c.clip.vision_config.patch_size = 8;
+        c
+    }
+
     pub fn cpu(cameras: Vec<String>) -> Self {
         let mut clip = ClipConfig::vit_b16();
         let v = &mut clip.vision_config;

@@ -17,11 +17,13 @@ use anyhow::{bail, Context};
 use candle_core::{DType, Device, Tensor};
 use candle_nn::VarBuilder;
 
+use super::augment::random_shift;
 use super::checkpoint::{save_pretrained, varmap_tensors, PretrainedConfig};
 use super::data::{frame_batch, run_anchors, shuffle, Manifest, Source, TaskData};
 use super::encoders::{write_wordpiece_tokenizer, Encoders};
 use super::normalize::{fold_embedding_stats, image_key, InputStats, RunningStats, GRIPPER_KEY, JOINT_KEY, TEXT_KEY};
 use super::policy::{init_vars, Inputs, Policy, PolicyConfig};
+use super::privileged::{StateHeads, TaskTargets as StateTargets};
 use super::train::{vars_by_name, OptimConfig, Trainer};
 use crate::embed::clip::{ClipText, ClipVision};
 use crate::embed::preprocess::ImageSize;
@@ -38,6 +40,10 @@ pub struct PretrainOptions {
     pub seed: u64,
     /// The GMM's std floor (the release: 1e-4), stored in the policy configuration.
     pub min_std: f64,
+    /// Weight of the auxiliary loss on privileged state ([`super::privileged`]); 0: none.
+    pub state_loss: f64,
+    /// Random-shift augmentation of every frame by up to this many pixels ([`super::augment`]); 0: none.
+    pub shift: usize,
     pub out: PathBuf,
     pub overwrite: bool,
     pub device: Device,
@@ -50,6 +56,9 @@ pub const CAMERAS: [&str; 2] = ["obs/agentview_rgb", "obs/eye_in_hand_rgb"];
 pub enum Preset {
     /// Small enough to train on a CPU (the embedded default)
     Cpu,
+    /// `cpu` with 8-pixel patches (16×16 tokens per 128² frame instead of 8×8): finer
+    /// spatial detail for 4× the tokens
+    CpuFine,
     /// The paper's sizes
     Paper,
 }
@@ -59,6 +68,7 @@ impl Preset {
         let cams = CAMERAS.iter().map(|s| s.to_string()).collect();
         match self {
             Preset::Cpu => PolicyConfig::cpu(cams),
+            Preset::CpuFine => PolicyConfig::cpu_fine(cams),
             Preset::Paper => PolicyConfig::paper(cams),
         }
     }
@@ -146,13 +156,35 @@ pub fn pretrain(opts: &PretrainOptions, log: &dyn Fn(String)) -> anyhow::Result<
     enc.set_differentiable(true);
     let mut policy = Policy::new(cfg.clone(), vb.clone())?;
     policy.set_base_trainable(&[0, 1, 2, 3, 4, 5]);
+    // the state heads train beside the policy and are not saved
+    let heads_map = candle_nn::VarMap::new();
+    let heads = if opts.state_loss > 0.0 {
+        let targets = tasks.iter().map(|t| StateTargets::load(&t.spec.prepared)).collect::<anyhow::Result<Vec<_>>>()?;
+        for (t, tg) in tasks.iter().zip(&targets) {
+            if tg.episodes.len() != t.episodes.len() {
+                bail!(
+                    "{}: {} episodes with state, {} with frames",
+                    t.spec.prepared.display(),
+                    tg.episodes.len(),
+                    t.episodes.len()
+                );
+            }
+        }
+        let dims: Vec<String> = targets.iter().map(|t| t.dim.to_string()).collect();
+        log(format!("pretrain: state loss weight {}, targets per task {}", opts.state_loss, dims.join(", ")));
+        let hvb = VarBuilder::from_varmap(&heads_map, DType::F32, dev);
+        Some(StateHeads::new(targets, cfg.cameras.len() * cfg.image_dim, hvb.pp("state_heads"))?)
+    } else {
+        None
+    };
 
     // Batches of RUN consecutive windows: a run of 8 windows needs 8 + T − 1 frames, not 8·T.
     const RUN: usize = 8;
     let mut all: Vec<_> = tasks.iter().enumerate().flat_map(|(i, t)| run_anchors(i, t, RUN)).collect();
     let per_batch = (opts.batch / RUN).max(1);
     let per_epoch = all.len().div_ceil(per_batch);
-    let vars = vars_by_name(&varmap);
+    let mut vars = vars_by_name(&varmap);
+    vars.extend(vars_by_name(&heads_map));
     let mut trainer = Trainer::new(vars, opts.optim.clone(), per_epoch * opts.epochs)?;
     log(format!(
         "pretrain: preset {}, {} trainable parameters, {} windows, {} batches of {} runs of {RUN} windows per epoch",
@@ -164,35 +196,50 @@ pub fn pretrain(opts: &PretrainOptions, log: &dyn Fn(String)) -> anyhow::Result<
     ));
     let mut rng = SplitMix64::new(opts.seed ^ 0x5052_4554);
     let mut drop_rng = SplitMix64::new(opts.seed ^ 0x4452_4f50);
+    let mut shift_rng = SplitMix64::new(opts.seed ^ 0x5348_4946);
     let mut losses = Vec::new();
+    let mut state_losses = Vec::new();
     let mut grad_norms = Vec::new();
     for epoch in 1..=opts.epochs {
         let te = Instant::now();
         shuffle(&mut all, &mut rng);
-        let mut sum = 0.0;
+        let (mut sum, mut state_sum) = (0.0, 0.0);
         for chunk in all.chunks(per_batch) {
-            let fb = frame_batch(&tasks, chunk, RUN, &cfg, dev)?;
+            let mut fb = frame_batch(&tasks, chunk, RUN, &cfg, dev)?;
+            for f in fb.frames.iter_mut() {
+                random_shift(f, frame.0, frame.1, opts.shift, &mut shift_rng);
+            }
             let (b, t) = (fb.windows, cfg.context);
             let gather = Tensor::from_vec(fb.gather.clone(), b * t, dev)?;
-            let images = fb
-                .frames
+            let unique = fb.frames.iter().map(|f| enc.embed_frames(f, dev)).collect::<anyhow::Result<Vec<_>>>()?;
+            let images = unique
                 .iter()
-                .map(|f| Ok(enc.embed_frames(f, dev)?.index_select(&gather, 0)?.reshape((b, t, cfg.image_dim))?))
+                .map(|u| Ok(u.index_select(&gather, 0)?.reshape((b, t, cfg.image_dim))?))
                 .collect::<anyhow::Result<Vec<_>>>()?;
             let texts = enc.embed_texts(&instructions.iter().map(String::as_str).collect::<Vec<_>>())?; // (tasks, P)
             let idx = Tensor::from_vec(fb.tasks.iter().map(|&i| i as u32).collect::<Vec<_>>(), b, dev)?;
             let text = texts.index_select(&idx, 0)?;
             let inputs = Inputs { images, taps: None, text, joint: fb.joint, gripper: fb.gripper };
             let out = policy.forward(&inputs, None, Some(&mut drop_rng))?;
-            let loss = out.nll(&fb.actions, &fb.mask)?;
+            let mut loss = out.nll(&fb.actions, &fb.mask)?;
             sum += loss.to_scalar::<f32>()? as f64;
+            if let Some(h) = &heads {
+                let state = h.loss(&Tensor::cat(&unique, 1)?, &fb.spans, dev)?;
+                state_sum += state.to_scalar::<f32>()? as f64;
+                loss = (loss + state.affine(opts.state_loss, 0.0)?)?;
+            }
             trainer.step(&loss)?;
         }
         let mean = sum / per_epoch as f64;
         losses.push(mean);
         let gs = trainer.take_grad_stats();
+        let state_note =
+            if heads.is_some() { format!(", state mse {:.4}", state_sum / per_epoch as f64) } else { String::new() };
+        if heads.is_some() {
+            state_losses.push(state_sum / per_epoch as f64);
+        }
         log(format!(
-            "pretrain: epoch {epoch}/{} loss {mean:.4} ({:.1}s); {}",
+            "pretrain: epoch {epoch}/{} loss {mean:.4}{state_note} ({:.1}s); {}",
             opts.epochs,
             te.elapsed().as_secs_f64(),
             gs.summary()
@@ -222,6 +269,7 @@ pub fn pretrain(opts: &PretrainOptions, log: &dyn Fn(String)) -> anyhow::Result<
     let tensors = varmap_tensors(&varmap)?;
     save_pretrained(&opts.out, &pcfg, &tensors, &tokenizer_path)?;
     let state = serde_json::json!({"epochs": opts.epochs, "losses": losses, "grad_norm": grad_norms, "seed": opts.seed,
+        "state_loss": opts.state_loss, "shift": opts.shift, "state_mse": state_losses,
         "optim": opts.optim, "batch": opts.batch, "wall_s": t0.elapsed().as_secs_f64()});
     std::fs::write(opts.out.join("state.json"), serde_json::to_string_pretty(&state)?)?;
     Ok(opts.out.clone())
@@ -284,4 +332,20 @@ pub fn load_encoders(dir: &Path, frame: (usize, usize), convention: &str, device
     let enc = crate::embed::Encoder::load(&files, device)?;
     let cfg = super::checkpoint::read_pretrained_config(dir)?;
     Encoders::new(enc.vision, enc.text, enc.tokenizer, frame, convention, cfg.image_size)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::Preset;
+
+    #[test]
+    fn cpu_fine_is_cpu_with_eight_pixel_patches() {
+        let (cpu, fine) = (Preset::Cpu.config(), Preset::CpuFine.config());
+        assert_eq!((cpu.clip.vision_config.patch_size, fine.clip.vision_config.patch_size), (16, 8));
+        assert_eq!(fine.preset, "cpu-fine");
+        let mut same = fine.clone();
+        same.preset = cpu.preset.clone();
+        same.clip.vision_config.patch_size = 16;
+        assert_eq!(same, cpu);
+    }
 }

@@ -20,12 +20,14 @@ use faer::{Accum, Mat, Par, Side};
 use serde::Serialize;
 
 use super::normalize::{image_key, RunningStats};
+use super::scene;
 use crate::embed::cache::{embed_topic, CacheFile};
 use crate::format::reader::PreparedFile;
 
 /// The targets probed unless asked for more.
 pub const DEFAULT_TARGETS: [&str; 2] = ["obs/ee_pos", "obs/gripper_states"];
 pub const PROBE_FORMAT: &str = "dmpel.probe";
+const OBJECT_POSES: &str = "obs/object_poses";
 
 /// One prepared file and its embedding cache.
 #[derive(Clone, Debug)]
@@ -43,11 +45,55 @@ pub enum Heldout {
     Files(Vec<ProbeFile>),
 }
 
+/// An object whose position (xyz from `obs/object_poses`) is probed.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub enum ObjectTarget {
+    /// The task's target object, per file (the BDDL goal's first object).
+    Goal,
+    /// An object by its name in `env_args.object_poses.objects`.
+    Named(String),
+}
+
+impl ObjectTarget {
+    /// `goal`, or an object name.
+    pub fn parse(s: &str) -> ObjectTarget {
+        if s == "goal" {
+            ObjectTarget::Goal
+        } else {
+            ObjectTarget::Named(s.to_string())
+        }
+    }
+
+    /// The report's key: `object:goal`, `object:basket_1`.
+    pub fn key(&self) -> String {
+        match self {
+            ObjectTarget::Goal => "object:goal".into(),
+            ObjectTarget::Named(n) => format!("object:{n}"),
+        }
+    }
+
+    /// Its first column in `obs/object_poses` rows of this file.
+    fn column(&self, file: &PreparedFile) -> anyhow::Result<usize> {
+        let objects = scene::pose_objects(file)?;
+        let name = match self {
+            ObjectTarget::Goal => scene::goal_object(file)?,
+            ObjectTarget::Named(n) => n.clone(),
+        };
+        let i = objects
+            .iter()
+            .position(|o| *o == name)
+            .with_context(|| format!("no object `{name}` in obs/object_poses (it holds {})", objects.join(", ")))?;
+        Ok(i * scene::POSE_VALUES)
+    }
+}
+
 pub struct ProbeOptions {
     pub train: Vec<ProbeFile>,
     pub heldout: Heldout,
     pub cameras: Vec<String>,
     pub targets: Vec<String>,
+    /// Objects whose positions are probed after `targets`.
+    pub objects: Vec<ObjectTarget>,
     /// λ / n: the ridge penalty per training sample on standardised features.
     pub ridge: f64,
     pub out: PathBuf,
@@ -112,6 +158,8 @@ struct Source {
     prepared: PreparedFile,
     cache: CacheFile,
     episodes: Vec<usize>,
+    /// Per probed object: its first column in `obs/object_poses`.
+    object_cols: Vec<usize>,
 }
 
 /// Features (len × D, row-major, raw) and every target (len × width) of one episode.
@@ -121,7 +169,7 @@ struct EpisodeData {
     targets: Vec<Vec<f32>>,
 }
 
-fn open(files: &[ProbeFile], keep: impl Fn(usize) -> bool) -> anyhow::Result<Vec<Source>> {
+fn open(files: &[ProbeFile], keep: impl Fn(usize) -> bool, objects: &[ObjectTarget]) -> anyhow::Result<Vec<Source>> {
     files
         .iter()
         .map(|f| {
@@ -136,7 +184,17 @@ fn open(files: &[ProbeFile], keep: impl Fn(usize) -> bool) -> anyhow::Result<Vec
                     f.prepared.display()
                 );
             }
-            Ok(Source { file: f.clone(), prepared, cache, episodes: (0..n).filter(|&e| keep(e)).collect() })
+            let object_cols = objects
+                .iter()
+                .map(|o| o.column(&prepared).with_context(|| format!("{}: --object {}", f.prepared.display(), o.key())))
+                .collect::<anyhow::Result<Vec<_>>>()?;
+            Ok(Source {
+                file: f.clone(),
+                prepared,
+                cache,
+                episodes: (0..n).filter(|&e| keep(e)).collect(),
+                object_cols,
+            })
         })
         .collect()
 }
@@ -192,6 +250,18 @@ impl Reader<'_> {
             }
             widths.push(w);
             targets.push(a.to_f32());
+        }
+        if !src.object_cols.is_empty() {
+            let poses = src.prepared.read_episode(ep, &[OBJECT_POSES])?.remove(0);
+            let w: usize = poses.shape.iter().skip(1).product();
+            let values = poses.to_f32();
+            for &c in &src.object_cols {
+                if c + 3 > w {
+                    bail!("{}: `{OBJECT_POSES}` of episode {ep} has {w} values per row", p.display());
+                }
+                widths.push(3);
+                targets.push((0..len).flat_map(|s| values[s * w + c..s * w + c + 3].iter().copied()).collect());
+            }
         }
         match &self.widths {
             None => self.widths = Some((fdim, widths)),
@@ -337,8 +407,10 @@ pub fn probe(opts: &ProbeOptions) -> anyhow::Result<ProbeReport> {
         bail!("--ridge {}: must be a non-negative number", opts.ridge);
     }
     let (train, test) = match &opts.heldout {
-        Heldout::Alternate => (open(&opts.train, |e| e % 2 == 0)?, open(&opts.train, |e| e % 2 == 1)?),
-        Heldout::Files(f) => (open(&opts.train, |_| true)?, open(f, |_| true)?),
+        Heldout::Alternate => {
+            (open(&opts.train, |e| e % 2 == 0, &opts.objects)?, open(&opts.train, |e| e % 2 == 1, &opts.objects)?)
+        }
+        Heldout::Files(f) => (open(&opts.train, |_| true, &opts.objects)?, open(f, |_| true, &opts.objects)?),
     };
     let count = |s: &[Source]| SplitSize {
         files: s.iter().filter(|x| !x.episodes.is_empty()).count(),
@@ -362,7 +434,8 @@ pub fn probe(opts: &ProbeOptions) -> anyhow::Result<ProbeReport> {
     let result = fit(&widths, opts.ridge, &mut visitor(&train), &mut visitor(&test))?;
     let mut targets = Vec::new();
     let mut off = 0;
-    for (k, &wd) in opts.targets.iter().zip(&widths.1) {
+    let keys: Vec<String> = opts.targets.iter().cloned().chain(opts.objects.iter().map(ObjectTarget::key)).collect();
+    for (k, &wd) in keys.iter().zip(&widths.1) {
         targets.push(TargetScore {
             key: k.clone(),
             dims: wd,

@@ -6,7 +6,6 @@ use std::path::Path;
 
 use serde::{Deserialize, Serialize};
 
-use crate::format::attrs::Attr;
 use crate::format::meta;
 use crate::format::reader::PreparedFile;
 
@@ -33,19 +32,11 @@ impl RenderMeshes {
 /// elsewhere (LeRobot) has no LIBERO render at all: None.
 pub fn recorded(path: &Path) -> anyhow::Result<Option<RenderMeshes>> {
     let file = PreparedFile::open(path)?;
-    let Some(attrs) = file.metadata(meta::HDF5_DATA_ATTRS) else {
+    if file.metadata(meta::HDF5_DATA_ATTRS).is_none() {
         return Ok(None);
-    };
-    let Some(raw) = attrs.get("env_args") else {
-        return Ok(Some(RenderMeshes::Original));
-    };
-    let attr: Attr = serde_json::from_str(raw)
-        .map_err(|e| anyhow::anyhow!("{}: metadata `{}` key env_args: {e}", path.display(), meta::HDF5_DATA_ATTRS))?;
-    let env_args: serde_json::Value = attr
-        .as_str()
-        .and_then(|s| serde_json::from_str(s).ok())
-        .ok_or_else(|| anyhow::anyhow!("{}: data@env_args is not a JSON string", path.display()))?;
-    match env_args.get("render_meshes").and_then(|v| v.as_str()) {
+    }
+    let env_args = super::scene::env_args(&file).map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
+    match env_args.as_ref().and_then(|a| a.get("render_meshes")).and_then(|v| v.as_str()) {
         None => Ok(Some(RenderMeshes::Original)),
         Some("simplified") => Ok(Some(RenderMeshes::Simplified)),
         Some("original") => Ok(Some(RenderMeshes::Original)),

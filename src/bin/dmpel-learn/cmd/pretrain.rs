@@ -24,6 +24,15 @@ pub struct Args {
     /// likeliest mode ignores the inputs; measured in tools/sim/README.md, "Learning")
     #[arg(long, default_value_t = dmpel::learn::gmm::DEFAULT_MIN_STD)]
     min_std: f64,
+    /// Weight of an auxiliary loss during pretraining only: linear heads from the frames'
+    /// image embeddings to the end-effector position, gripper opening and recorded object
+    /// positions (MSE on standardised targets). The heads are not saved; 0: no such loss
+    #[arg(long, default_value_t = 0.0)]
+    state_loss: f64,
+    /// Random-shift augmentation: every training frame translated by up to this many
+    /// pixels in each direction, edges replicated (the release's random shift); 0: none
+    #[arg(long, default_value_t = 0)]
+    shift: usize,
     #[command(flatten)]
     optim: OptimArgs,
     /// Output checkpoint folder
@@ -35,6 +44,9 @@ pub struct Args {
 
 pub fn run(a: Args) -> anyhow::Result<PathBuf> {
     check_min_std(a.min_std)?;
+    if !(a.state_loss.is_finite() && a.state_loss >= 0.0) {
+        return Err(crate::UsageError(format!("--state-loss {}: must be a finite number ≥ 0", a.state_loss)).into());
+    }
     let opts = PretrainOptions {
         manifest: a.data.manifest(false)?,
         preset: a.preset,
@@ -44,6 +56,8 @@ pub fn run(a: Args) -> anyhow::Result<PathBuf> {
         optim: a.optim.config(),
         seed: a.optim.seed,
         min_std: a.min_std,
+        state_loss: a.state_loss,
+        shift: a.shift,
         out: a.out,
         overwrite: a.overwrite,
         device: candle_core::Device::Cpu,

@@ -5,7 +5,7 @@ use std::path::PathBuf;
 
 use anyhow::Context;
 use dmpel::learn::data::Manifest;
-use dmpel::learn::probe::{self, Heldout, ProbeFile, ProbeOptions, DEFAULT_TARGETS};
+use dmpel::learn::probe::{self, Heldout, ObjectTarget, ProbeFile, ProbeOptions, DEFAULT_TARGETS};
 
 use super::DataArgs;
 use crate::UsageError;
@@ -24,6 +24,11 @@ pub struct Args {
     /// A low-dim key to probe besides obs/ee_pos and obs/gripper_states (repeatable), e.g. obs/object_poses
     #[arg(long = "target")]
     targets: Vec<String>,
+    /// An object whose position (xyz of its pose in obs/object_poses) is probed
+    /// (repeatable): a name from the demo file's env_args.object_poses.objects, e.g.
+    /// basket_1, or `goal`, each file's target object (the BDDL goal's first object)
+    #[arg(long = "object")]
+    objects: Vec<String>,
     /// Camera embeddings used as features (default: obs/agentview_rgb and obs/eye_in_hand_rgb)
     #[arg(long = "camera")]
     cameras: Vec<String>,
@@ -88,7 +93,13 @@ pub fn run(a: Args) -> anyhow::Result<PathBuf> {
     } else {
         a.cameras
     };
-    let opts = ProbeOptions { train, heldout, cameras, targets, ridge: a.ridge, out: a.out };
+    let mut objects: Vec<ObjectTarget> = Vec::new();
+    for o in a.objects.iter().map(|o| ObjectTarget::parse(o)) {
+        if !objects.contains(&o) {
+            objects.push(o);
+        }
+    }
+    let opts = ProbeOptions { train, heldout, cameras, targets, objects, ridge: a.ridge, out: a.out };
     let report = probe::probe(&opts)?;
     print!("{}", report.table());
     Ok(opts.out)
