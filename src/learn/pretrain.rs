@@ -233,10 +233,11 @@ pub fn pretrain(opts: &PretrainOptions, log: &dyn Fn(String)) -> anyhow::Result<
         let mean = sum / per_epoch as f64;
         losses.push(mean);
         let gs = trainer.take_grad_stats();
-        let state_note =
-            if heads.is_some() { format!(", state mse {:.4}", state_sum / per_epoch as f64) } else { String::new() };
+        let mut state_note = String::new();
         if heads.is_some() {
-            state_losses.push(state_sum / per_epoch as f64);
+            let mse = state_sum / per_epoch as f64;
+            state_losses.push(mse);
+            state_note = format!(", state mse {mse:.4}");
         }
         log(format!(
             "pretrain: epoch {epoch}/{} loss {mean:.4}{state_note} ({:.1}s); {}",

@@ -12,16 +12,15 @@
 use std::path::Path;
 
 use anyhow::{bail, Context};
-use candle_core::{DType, Device, Tensor};
+use candle_core::{Device, Tensor};
 use candle_nn::{Module, VarBuilder};
 
 use super::data::FrameSpan;
-use super::scene;
+use super::scene::{self, OBJECT_POSES};
 use crate::format::reader::PreparedFile;
 
 pub const EE_POS: &str = "obs/ee_pos";
 pub const GRIPPER: &str = "obs/gripper_states";
-pub const OBJECT_POSES: &str = "obs/object_poses";
 /// Standard-deviation floor of a target (metres): an object that only jitters by
 /// fractions of a millimetre is not amplified into noise.
 pub const STD_FLOOR: f32 = 0.005;
@@ -140,7 +139,6 @@ impl StateHeads {
     /// (measured: a state MSE of 435 in the first epoch); the encoder scales what the heads need.
     pub fn loss(&self, emb: &Tensor, spans: &[FrameSpan], device: &Device) -> anyhow::Result<Tensor> {
         let u = emb.dim(0)?;
-        let z = emb;
         let mut total: Option<Tensor> = None;
         let mut offset = 0usize;
         let mut by_task: Vec<(Vec<u32>, Vec<f32>)> = vec![(Vec::new(), Vec::new()); self.targets.len()];
@@ -162,9 +160,9 @@ impl StateHeads {
             }
             let n = idx.len();
             let d = self.targets[task].dim;
-            let x = z.index_select(&Tensor::from_vec(idx, n, device)?, 0)?;
+            let x = emb.index_select(&Tensor::from_vec(idx, n, device)?, 0)?;
             let pred = self.heads[task].forward(&x)?;
-            let target = Tensor::from_vec(tgt, (n, d), device)?.to_dtype(DType::F32)?;
+            let target = Tensor::from_vec(tgt, (n, d), device)?;
             // this task's share of the frames times its mean squared error
             let sse = (pred - target)?.sqr()?.sum_all()?.affine(1.0 / (d * u) as f64, 0.0)?;
             total = Some(match total {

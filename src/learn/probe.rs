@@ -20,14 +20,13 @@ use faer::{Accum, Mat, Par, Side};
 use serde::Serialize;
 
 use super::normalize::{image_key, RunningStats};
-use super::scene;
+use super::scene::{self, OBJECT_POSES};
 use crate::embed::cache::{embed_topic, CacheFile};
 use crate::format::reader::PreparedFile;
 
 /// The targets probed unless asked for more.
 pub const DEFAULT_TARGETS: [&str; 2] = ["obs/ee_pos", "obs/gripper_states"];
 pub const PROBE_FORMAT: &str = "dmpel.probe";
-const OBJECT_POSES: &str = "obs/object_poses";
 
 /// One prepared file and its embedding cache.
 #[derive(Clone, Debug)]

@@ -10,6 +10,8 @@ use crate::format::attrs::Attr;
 use crate::format::meta;
 use crate::format::reader::PreparedFile;
 
+/// Every movable object's pose per step (our generator's one key beyond LIBERO's layout).
+pub const OBJECT_POSES: &str = "obs/object_poses";
 /// Values per object in `obs/object_poses`: position xyz, quaternion wxyz.
 pub const POSE_VALUES: usize = 7;
 
