@@ -1371,4 +1371,53 @@ fn probe_objects_and_pretraining_state_loss() {
     let err = common::stderr(&o);
     assert!(!o.status.success() && err.contains("task_0_demo.mcap") && err.contains("bowl_1"), "{err}");
     assert!(err.contains("basket_1, ketchup_1"), "{err}");
+
+    // the grid readout: recorded in the checkpoint, (G²+1)·width values per cached frame,
+    // read by the probe; a tap cache's tokens probed pooled
+    let grid = root.join("grid");
+    let o = learn(&["pretrain", "--manifest", s(&manifest), "--epochs", "1", "--readout", "grid:2", "-o", s(&grid)]);
+    ok(&o, "pretrain --readout grid:2");
+    let cfg = read_json(&grid.join("config.json"));
+    assert_eq!(cfg["policy"]["clip"]["vision_config"]["readout"], "grid:2", "{cfg}");
+    assert_eq!(cfg["policy"]["image_dim"], 5 * 64, "{cfg}");
+    let plain_cfg = std::fs::read_to_string(plain.join("config.json")).expect("config");
+    assert!(!plain_cfg.contains("readout"), "the class readout writes no field: {plain_cfg}");
+    let gcaches = root.join("grid-caches");
+    let o = common::run(&[
+        "cache-embeddings",
+        "--weights",
+        s(&grid),
+        "--tap-block",
+        "1",
+        "--cache-dir",
+        s(&gcaches),
+        s(&prepared),
+    ]);
+    ok(&o, "cache-embeddings (grid readout, tap)");
+    let cache = dmpel::embed::cache::CacheFile::open(gcaches.join("task_0_demo.clip.mcap")).expect("cache");
+    let (shape, _) = cache.read(0, "/embed/obs/agentview_rgb").expect("embedding");
+    assert_eq!(shape, [16, 5 * 64]);
+    let (shape, _) = cache.read(0, "/tap/obs/agentview_rgb").expect("tap");
+    assert_eq!(shape, [16, 5, 64], "a 32×32 frame has 2×2 patches and a class token");
+    let gm = root.join("grid-suite.json");
+    let text = serde_json::to_string(&m).expect("json").replace("caches/", "grid-caches/");
+    std::fs::write(&gm, text).expect("write manifest");
+    let probe = |features: &str| {
+        let o = learn(&["probe", "--manifest", s(&gm), "--features", features, "-o", s(&out)]);
+        ok(&o, features);
+        read_json(&out)
+    };
+    for (features, dim) in [("embedding", 2 * 5 * 64), ("tap-mean", 2 * 2 * 64), ("tap-grid:2", 2 * 5 * 64)] {
+        let v = probe(features);
+        assert_eq!((v["readout"].as_str(), v["feature_dim"].as_u64()), (Some(features), Some(dim as u64)), "{v}");
+    }
+    let o = learn(&["probe", "--manifest", s(&gm), "--features", "tap-grid:3", "-o", s(&out)]);
+    let err = common::stderr(&o);
+    assert!(!o.status.success() && err.contains("finer than the 2×2 patch grid"), "{err}");
+    let o = learn(&["probe", "--manifest", s(&manifest), "--features", "tap-mean", "-o", s(&out)]);
+    let err = common::stderr(&o);
+    assert!(!o.status.success() && err.contains("/tap/obs/") && err.contains("--tap-block"), "{err}");
+    let o = learn(&["pretrain", "--manifest", s(&manifest), "--readout", "grid:9", "-o", s(&root.join("bad"))]);
+    let err = common::stderr(&o);
+    assert!(!o.status.success() && err.contains("--readout grid:9") && err.contains("8×8"), "{err}");
 }

@@ -655,6 +655,7 @@ fn input_standardisation_gradient() {
         min: vec![0.0; n],
         max: vec![1.0; n],
         count: 100,
+        scale_floor: None,
     };
     cfg.input_stats = Some([(image_key("obs/agentview_rgb"), stats)].into_iter().collect());
     let norm = InputNorm::new(&cfg, &Device::Cpu).unwrap();

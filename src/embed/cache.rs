@@ -11,6 +11,7 @@ use half::f16;
 use mcap::records::Metadata;
 use memmap2::Mmap;
 
+use super::clip::Readout;
 use super::preprocess::{Flip, ImageSize, Preprocess};
 use super::{EmbedError, Encoder, EncoderIdentity, StoreDType};
 use crate::format::container::{check_format, Container, ContainerError};
@@ -27,7 +28,16 @@ pub const CACHE_FORMAT_VERSION: &str = "1";
 pub const EMBED_RECORD: &str = "dmpel.embeddings";
 pub const INSTRUCTION_TOPIC: &str = "/embed/instruction";
 /// What the vectors are, recorded in the cache.
-pub const IMAGE_EMBEDDING: &str = "vision_model pooled output (class token after post_layernorm), hidden_size values";
+/// What a cache's image embedding holds, as its metadata says it.
+pub fn image_embedding(readout: Readout) -> String {
+    match readout {
+        Readout::Class => "vision_model pooled output (class token after post_layernorm), hidden_size values".into(),
+        Readout::Grid(g) => format!(
+            "vision_model readout grid:{g}: the class token, then the patch tokens averaged over {g}x{g} cells (row-major), each after post_layernorm, (1 + {}) x hidden_size values",
+            g * g
+        ),
+    }
+}
 pub const TEXT_EMBEDDING: &str =
     "text_projection of the text_model output at the first end-of-text token, projection_dim values";
 
@@ -341,8 +351,13 @@ pub fn cache_file(
     let werr = |e: String| CacheError::Write(output.clone(), e);
     let tmp = crate::atomic::temp_file(out_dir, ".dmpel-cache-", ".mcap.tmp").map_err(|e| werr(e.to_string()))?;
     let (tmp_file, tmp_path) = tmp.into_parts();
-    let mut w = CacheWriter::new(BufWriter::with_capacity(1 << 20, tmp_file), &cameras, opts)
-        .map_err(|e| werr(e.to_string()))?;
+    let mut w = CacheWriter::new(
+        BufWriter::with_capacity(1 << 20, tmp_file),
+        &cameras,
+        opts,
+        encoder.config.vision_config.readout,
+    )
+    .map_err(|e| werr(e.to_string()))?;
     let rate = file.rate_hz();
     let episodes = file.episodes().to_vec();
     let cam_keys: Vec<&str> = cameras.iter().map(|c| c.key.as_str()).collect();
@@ -435,7 +450,7 @@ pub fn cache_file(
         ),
         ("image_mean".to_string(), format!("{:?}", super::preprocess::CLIP_MEAN)),
         ("image_std".to_string(), format!("{:?}", super::preprocess::CLIP_STD)),
-        ("image_embedding".to_string(), IMAGE_EMBEDDING.into()),
+        ("image_embedding".to_string(), image_embedding(encoder.config.vision_config.readout)),
         ("text_embedding".to_string(), TEXT_EMBEDDING.into()),
         ("instruction".to_string(), file.instruction().to_string()),
         ("instruction_tokens".to_string(), serde_json::to_string(&ids).unwrap_or_default()),
@@ -474,7 +489,7 @@ struct CacheWriter<W: Write + Seek> {
 }
 
 impl<W: Write + Seek> CacheWriter<W> {
-    fn new(w: W, cameras: &[KeySpec], opts: &CacheOptions) -> Result<Self, mcap::McapError> {
+    fn new(w: W, cameras: &[KeySpec], opts: &CacheOptions, readout: Readout) -> Result<Self, mcap::McapError> {
         let mut mcap = crate::format::container::write_options(
             opts.writer.compression.mcap(),
             opts.writer.chunk_size,
@@ -504,7 +519,7 @@ impl<W: Write + Seek> CacheWriter<W> {
                 sid,
                 &embed_topic(c),
                 MESSAGE_ENCODING,
-                &md(&[src.clone(), ("embedding", IMAGE_EMBEDDING.into()), ("dtype", dt.clone())]),
+                &md(&[src.clone(), ("embedding", image_embedding(readout)), ("dtype", dt.clone())]),
             )?);
             if let Some(b) = opts.tap_block {
                 let what = format!("tokens entering vision_model.encoder.layers.{b} (class token first)");

@@ -29,6 +29,101 @@ pub struct VisionConfig {
     pub image_size: usize,
     pub layer_norm_eps: f64,
     pub hidden_act: String,
+    /// What the tower returns as its embedding (dmpel's own field; absent: the class token).
+    #[serde(skip_serializing_if = "Readout::is_class")]
+    pub readout: Readout,
+}
+
+/// What the image tower returns as its embedding (`vision_config.readout`).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(try_from = "String", into = "String")]
+pub enum Readout {
+    /// The class token after `post_layernorm` (HF's `pooler_output`): D values.
+    #[default]
+    Class,
+    /// The class token and the patch tokens average-pooled to G×G cells, each after
+    /// `post_layernorm`, concatenated: (G² + 1)·D values that keep the spatial layout
+    /// (`grid:G`; G = the patch grid's side keeps every patch token).
+    Grid(usize),
+}
+
+impl Readout {
+    pub fn is_class(&self) -> bool {
+        *self == Readout::Class
+    }
+
+    /// `class` or `grid:G` (G ≥ 1).
+    pub fn parse(s: &str) -> Result<Readout, String> {
+        match s {
+            "class" => Ok(Readout::Class),
+            _ => match s.strip_prefix("grid:").map(str::parse::<usize>) {
+                Some(Ok(g)) if g > 0 => Ok(Readout::Grid(g)),
+                _ => Err(format!("readout `{s}` is neither `class` nor `grid:G` (G ≥ 1)")),
+            },
+        }
+    }
+
+    pub fn name(&self) -> String {
+        match self {
+            Readout::Class => "class".into(),
+            Readout::Grid(g) => format!("grid:{g}"),
+        }
+    }
+
+    /// Tokens in the embedding: 1, or G² + 1.
+    pub fn tokens(&self) -> usize {
+        match self {
+            Readout::Class => 1,
+            Readout::Grid(g) => g * g + 1,
+        }
+    }
+
+    /// (tokens, g² + 1): row 0 picks the class token, row 1 + k averages the patch tokens
+    /// of cell k (row-major cells over a row-major `g`×`g` patch grid).
+    fn pool_matrix(&self, g: usize) -> Result<Vec<f32>, String> {
+        let cells = match *self {
+            Readout::Class => 0,
+            Readout::Grid(c) if c <= g => c,
+            Readout::Grid(c) => return Err(format!("readout grid:{c} is finer than the {g}×{g} patch grid")),
+        };
+        let n = g * g + 1;
+        let mut m = vec![0f32; self.tokens() * n];
+        m[0] = 1.0;
+        let mut count = vec![0usize; cells * cells];
+        let cell = |r: usize, c: usize| (r * cells / g) * cells + c * cells / g;
+        for r in 0..g {
+            for c in 0..g {
+                count[cell(r, c)] += 1;
+            }
+        }
+        for r in 0..g {
+            for c in 0..g {
+                let k = cell(r, c);
+                m[(1 + k) * n + 1 + r * g + c] = 1.0 / count[k] as f32;
+            }
+        }
+        Ok(m)
+    }
+}
+
+impl From<Readout> for String {
+    fn from(r: Readout) -> String {
+        r.name()
+    }
+}
+
+impl TryFrom<String> for Readout {
+    type Error = String;
+    fn try_from(s: String) -> Result<Readout, String> {
+        Readout::parse(&s)
+    }
+}
+
+impl VisionConfig {
+    /// Values per image embedding: `hidden_size` × the readout's tokens.
+    pub fn embedding_dim(&self) -> usize {
+        self.hidden_size * self.readout.tokens()
+    }
 }
 
 impl Default for VisionConfig {
@@ -42,6 +137,7 @@ impl Default for VisionConfig {
             image_size: 224,
             layer_norm_eps: 1e-5,
             hidden_act: "quick_gelu".into(),
+            readout: Readout::Class,
         }
     }
 }
@@ -122,6 +218,12 @@ impl ClipConfig {
         }
         if !v.image_size.is_multiple_of(v.patch_size) {
             return Err(format!("image_size {} is not a multiple of patch_size {}", v.image_size, v.patch_size));
+        }
+        if let Readout::Grid(g) = v.readout {
+            let side = v.image_size / v.patch_size;
+            if g == 0 || g > side {
+                return Err(format!("vision_config.readout grid:{g}: the patch grid is {side}×{side}"));
+            }
         }
         for act in [&v.hidden_act, &t.hidden_act] {
             if act != "quick_gelu" && act != "gelu" {
@@ -270,7 +372,8 @@ fn blocks(
 
 /// What the image tower returns for a batch.
 pub struct VisionOutput {
-    /// (B, D): the class token after `post_layernorm` (HF's `pooler_output`).
+    /// (B, D·tokens): the readout ([`Readout`]); by default the class token after
+    /// `post_layernorm` (HF's `pooler_output`).
     pub pooled: Tensor,
     /// (B, N, D): the activations entering the tapped block, when one was asked for.
     pub tap: Option<Tensor>,
@@ -378,7 +481,16 @@ impl ClipVision {
             }
             x = layer.forward(&x, None)?;
         }
-        let pooled = self.post_ln.forward(&x.i((.., 0))?, self.differentiable)?; // (B, D)
+        let pooled = match self.cfg.readout {
+            Readout::Class => self.post_ln.forward(&x.i((.., 0))?, self.differentiable)?, // (B, D)
+            readout => {
+                let k = readout.tokens();
+                let m = readout.pool_matrix(g).map_err(candle_core::Error::msg)?;
+                let m = Tensor::from_vec(m, (k, g * g + 1), x.device())?.to_dtype(x.dtype())?;
+                let cells = m.broadcast_left(b)?.matmul(&x.contiguous()?)?; // (B, K, D)
+                self.post_ln.forward(&cells, self.differentiable)?.reshape((b, k * d))?
+            }
+        };
         Ok(VisionOutput { pooled, tap: tapped })
     }
 
@@ -546,6 +658,69 @@ mod tests {
                 assert!((w - if i == j { 1.0 } else { 0.0 }).abs() < 1e-6);
             }
         }
+    }
+
+    fn tiny(readout: Readout) -> ClipConfig {
+        let mut c = ClipConfig::vit_b16();
+        let v = &mut c.vision_config;
+        (v.hidden_size, v.intermediate_size, v.num_hidden_layers, v.num_attention_heads) = (8, 16, 1, 2);
+        (v.image_size, v.patch_size, v.readout) = (16, 4, readout);
+        c
+    }
+
+    #[test]
+    fn readout_parses_serialises_and_pools_cells() {
+        assert_eq!(Readout::parse("class"), Ok(Readout::Class));
+        assert_eq!(Readout::parse("grid:4"), Ok(Readout::Grid(4)));
+        for bad in ["grid:0", "grid", "grid:x", "mean"] {
+            assert!(Readout::parse(bad).is_err(), "{bad}");
+        }
+        // the class readout leaves the configuration's JSON as it was before the field
+        let class = serde_json::to_value(&tiny(Readout::Class).vision_config).unwrap();
+        assert!(class.get("readout").is_none(), "{class}");
+        let grid = tiny(Readout::Grid(2));
+        let text = serde_json::to_string(&grid).unwrap();
+        assert!(text.contains(r#""readout":"grid:2""#), "{text}");
+        assert_eq!(serde_json::from_str::<ClipConfig>(&text).unwrap(), grid);
+        assert!(serde_json::from_str::<VisionConfig>(r#"{"readout":"grid:0"}"#).is_err());
+        assert_eq!(grid.vision_config.embedding_dim(), 8 * 5);
+        assert!(tiny(Readout::Grid(5)).check().is_err(), "a 4×4 patch grid has no 5×5 cells");
+        // a 4×4 patch grid in 2×2 cells: cell 0 averages patches 0, 1, 4, 5 (tokens 1, 2, 5, 6)
+        let m = Readout::Grid(2).pool_matrix(4).unwrap();
+        let n = 17;
+        assert_eq!(m.len(), 5 * n);
+        assert_eq!(m[0], 1.0);
+        let row = |k: usize| -> Vec<usize> { (0..n).filter(|&j| m[k * n + j] != 0.0).collect() };
+        assert_eq!(row(1), vec![1, 2, 5, 6]);
+        assert_eq!(row(4), vec![11, 12, 15, 16]);
+        assert!((0..5).all(|k| ((0..n).map(|j| m[k * n + j]).sum::<f32>() - 1.0).abs() < 1e-6));
+    }
+
+    #[test]
+    fn grid_readout_starts_with_the_class_token_and_keeps_patches_apart() {
+        let dev = Device::Cpu;
+        let w = random_weights(&tiny(Readout::Class), 3, &dev).unwrap();
+        let tower =
+            |r: Readout| ClipVision::new(&tiny(r), VarBuilder::from_tensors(w.clone(), DType::F32, &dev)).unwrap();
+        let mut rng = SplitMix64::new(5);
+        let px: Vec<f32> = (0..2 * 3 * 16 * 16).map(|_| rng.normal_f32()).collect();
+        let px = Tensor::from_vec(px, (2, 3, 16, 16), &dev).unwrap();
+        let class: Vec<Vec<f32>> = tower(Readout::Class).forward(&px, None).unwrap().pooled.to_vec2().unwrap();
+        let grid: Vec<Vec<f32>> = tower(Readout::Grid(2)).forward(&px, None).unwrap().pooled.to_vec2().unwrap();
+        let full: Vec<Vec<f32>> = tower(Readout::Grid(4)).forward(&px, None).unwrap().pooled.to_vec2().unwrap();
+        assert_eq!((grid[0].len(), full[0].len()), (5 * 8, 17 * 8));
+        for b in 0..2 {
+            for j in 0..8 {
+                assert!((grid[b][j] - class[b][j]).abs() < 1e-5 && (full[b][j] - class[b][j]).abs() < 1e-5);
+            }
+            // distinct cells differ (the patches are random)
+            assert!((0..8).any(|j| (grid[b][8 + j] - grid[b][16 + j]).abs() > 1e-3));
+        }
+        // a frame larger than the training size (resampled positions) pools its own grid
+        let big = Tensor::zeros((1, 3, 32, 32), DType::F32, &dev).unwrap();
+        assert_eq!(tower(Readout::Grid(4)).forward(&big, None).unwrap().pooled.dims(), &[1, 17 * 8]);
+        let small = Tensor::zeros((1, 3, 4, 4), DType::F32, &dev).unwrap();
+        assert!(tower(Readout::Grid(2)).forward(&small, None).is_err(), "1×1 patches have no 2×2 cells");
     }
 
     #[test]

@@ -63,6 +63,11 @@ pub struct FeatureStats {
     pub max: Vec<f32>,
     /// Samples (rows) the statistics were computed from.
     pub count: u64,
+    /// A lower bound on every dimension's scale in [`FeatureStats::affine`], beside the
+    /// relative floor. Set for image embeddings read out as a patch grid: the key's
+    /// median std ([`FeatureStats::with_median_floor`]).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub scale_floor: Option<f32>,
 }
 
 /// Every input's statistics by key (sorted: the same data give the same file).
@@ -83,9 +88,24 @@ impl FeatureStats {
             .mean
             .iter()
             .zip(&self.std)
-            .map(|(&m, &s)| (s as f64).max(STD_FLOOR * (m as f64).abs().max(1.0)) as f32)
+            .map(|(&m, &s)| {
+                let floor = STD_FLOOR * (m as f64).abs().max(1.0);
+                (s as f64).max(floor).max(self.scale_floor.unwrap_or(0.0) as f64) as f32
+            })
             .collect();
         (self.mean.clone(), scale)
+    }
+
+    /// These statistics with `scale_floor` at the median of the stds. A grid readout's
+    /// cells that barely vary over the pretraining scenes (std 2e-4 where the median is
+    /// 0.1) would otherwise reach the experts and the router amplified up to 10⁴× in a
+    /// new scene: measured on LIBERO-Object with a kitchen-pretrained encoder,
+    /// tools/sim/README.md ("The image readout").
+    pub fn with_median_floor(mut self) -> FeatureStats {
+        let mut s: Vec<f32> = self.std.iter().copied().filter(|x| x.is_finite()).collect();
+        s.sort_by(f32::total_cmp);
+        self.scale_floor = s.get(s.len() / 2).copied();
+        self
     }
 
     fn check(&self, key: &str, dim: usize) -> Result<()> {
@@ -166,7 +186,7 @@ impl RunningStats {
             })
             .collect();
         let finite = |v: &[f32]| v.iter().map(|x| if x.is_finite() { *x } else { 0.0 }).collect::<Vec<_>>();
-        FeatureStats { mean, std, min: finite(&self.min), max: finite(&self.max), count: self.count }
+        FeatureStats { mean, std, min: finite(&self.min), max: finite(&self.max), count: self.count, scale_floor: None }
     }
 }
 
@@ -360,10 +380,25 @@ mod tests {
             min: vec![2.0, -1.0],
             max: vec![2.0, 1.0],
             count: 10,
+            scale_floor: None,
         };
         let (m, sd) = s.affine();
         assert_eq!(m, vec![2.0, 0.0]);
         assert_eq!(sd, vec![2e-6, 0.5]);
+        // the median floor: stds 0, 0.5, 0.1 → median 0.1 bounds the scales from below
+        let three = FeatureStats {
+            mean: vec![2.0, 0.0, 0.0],
+            std: vec![0.0, 0.5, 0.1],
+            min: vec![0.0; 3],
+            max: vec![1.0; 3],
+            count: 10,
+            scale_floor: None,
+        }
+        .with_median_floor();
+        assert_eq!(three.scale_floor, Some(0.1));
+        assert_eq!(three.affine().1, vec![0.1, 0.5, 0.1]);
+        let text = serde_json::to_string(&s).unwrap();
+        assert!(!text.contains("scale_floor"), "no floor, no field: {text}");
         let one = FeatureStats { count: 1, ..s };
         assert_eq!(one.affine(), (vec![0.0, 0.0], vec![1.0, 1.0]));
     }

@@ -164,7 +164,7 @@ impl PolicyConfig {
             joint_dim: 7,
             gripper_dim: 2,
             cameras,
-            image_dim: clip.vision_config.hidden_size,
+            image_dim: clip.vision_config.embedding_dim(),
             text_dim: clip.projection_dim,
             bias_experts: false,
             clip,
@@ -175,11 +175,6 @@ impl PolicyConfig {
         }
     }
 
-    /// The embedded default's sizes: a small CLIP-layout encoder trained from scratch at
-    /// 128×128 (patch 16, width 64, 2 blocks) and a 2-layer, 64-wide transformer, so
-    /// that pretraining, three lifelong methods and closed-loop evaluation fit about an
-    /// hour on two CPU cores. Ranks stay at the paper's (8 in CLIP blocks, 16 elsewhere,
-    /// capped by the layer's width).
     /// [`PolicyConfig::cpu`] with 8-pixel patches in the image tower.
     pub fn cpu_fine(cameras: Vec<String>) -> Self {
         let mut c = Self::cpu(cameras);
@@ -188,6 +183,11 @@ impl PolicyConfig {
         c
     }
 
+    /// The embedded default's sizes: a small CLIP-layout encoder trained from scratch at
+    /// 128×128 (patch 16, width 64, 2 blocks) and a 2-layer, 64-wide transformer, so
+    /// that pretraining, three lifelong methods and closed-loop evaluation fit about an
+    /// hour on two CPU cores. Ranks stay at the paper's (8 in CLIP blocks, 16 elsewhere,
+    /// capped by the layer's width).
     pub fn cpu(cameras: Vec<String>) -> Self {
         let mut clip = ClipConfig::vit_b16();
         let v = &mut clip.vision_config;
@@ -221,7 +221,7 @@ impl PolicyConfig {
             joint_dim: 7,
             gripper_dim: 2,
             cameras,
-            image_dim: clip.vision_config.hidden_size,
+            image_dim: clip.vision_config.embedding_dim(),
             text_dim: clip.projection_dim,
             bias_experts: false,
             clip,
@@ -413,6 +413,16 @@ impl Policy {
                     return Err(shape_err(
                         "policy",
                         format!("tap block {n}: the image tower has blocks 0..{}", layers - 1),
+                    ));
+                }
+                let readout = cfg.clip.vision_config.readout;
+                if !readout.is_class() {
+                    return Err(shape_err(
+                        "policy",
+                        format!(
+                            "tap block {n}: the tap path reads the class token, this encoder's readout is {}",
+                            readout.name()
+                        ),
                     ));
                 }
                 Some(TapBlocks::new(vb.pp("encoders").pp("clip"), &cfg.clip.vision_config, n, cfg.rank_clip)?)

@@ -25,7 +25,7 @@ use super::normalize::{fold_embedding_stats, image_key, InputStats, RunningStats
 use super::policy::{init_vars, Inputs, Policy, PolicyConfig};
 use super::privileged::{StateHeads, TaskTargets as StateTargets};
 use super::train::{vars_by_name, OptimConfig, Trainer};
-use crate::embed::clip::{ClipText, ClipVision};
+use crate::embed::clip::{ClipText, ClipVision, Readout};
 use crate::embed::preprocess::ImageSize;
 use crate::embed::tokenizer::{ClipTokenizer, TEXT_TOKENS};
 use crate::rng::SplitMix64;
@@ -44,6 +44,8 @@ pub struct PretrainOptions {
     pub state_loss: f64,
     /// Random-shift augmentation of every frame by up to this many pixels ([`super::augment`]); 0: none.
     pub shift: usize,
+    /// The image tower's readout, what the policy (and every cache made from it) reads.
+    pub readout: Readout,
     pub out: PathBuf,
     pub overwrite: bool,
     pub device: Device,
@@ -82,6 +84,9 @@ pub fn pretrain(opts: &PretrainOptions, log: &dyn Fn(String)) -> anyhow::Result<
     let dev = &opts.device;
     let mut cfg = opts.preset.config();
     cfg.min_std = opts.min_std;
+    cfg.clip.vision_config.readout = opts.readout;
+    cfg.image_dim = cfg.clip.vision_config.embedding_dim();
+    cfg.clip.check().map_err(|e| anyhow::anyhow!("--readout {}: {e}", opts.readout.name()))?;
     let work = tempfile::tempdir()?;
     let tokenizer_path: PathBuf;
     let varmap = candle_nn::VarMap::new();
@@ -115,7 +120,11 @@ pub fn pretrain(opts: &PretrainOptions, log: &dyn Fn(String)) -> anyhow::Result<
         Some(dir) => {
             let files = crate::embed::locate(Some(dir))?;
             cfg.clip = files.config.clone();
-            cfg.image_dim = cfg.clip.vision_config.hidden_size;
+            cfg.clip.vision_config.readout = opts.readout;
+            cfg.clip
+                .check()
+                .map_err(|e| anyhow::anyhow!("{}: --readout {}: {e}", dir.display(), opts.readout.name()))?;
+            cfg.image_dim = cfg.clip.vision_config.embedding_dim();
             cfg.text_dim = cfg.clip.projection_dim;
             tokenizer_path = files.tokenizer.clone();
             image_size = ImageSize::Native;
@@ -318,7 +327,9 @@ fn embedding_stats(
                 }
             }
         }
-        out.insert(image_key(camera), rs.finish());
+        let stats = rs.finish();
+        let stats = if cfg.clip.vision_config.readout.is_class() { stats } else { stats.with_median_floor() };
+        out.insert(image_key(camera), stats);
     }
     let texts = enc.embed_texts(&instructions.iter().map(String::as_str).collect::<Vec<_>>())?;
     let mut rs = RunningStats::new(cfg.text_dim);

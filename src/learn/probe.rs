@@ -4,6 +4,9 @@
 //! standardised per dimension with the TRAINING demos' statistics) to low-dimensional
 //! keys of the prepared files (`obs/ee_pos`, `obs/gripper_states`, any `--target`),
 //! fitted on training demos and scored on held-out ones: R² per target dimension.
+//! `--features` reads a tapped block's tokens instead (a cache made with `--tap-block`),
+//! pooled to keep their spatial layout ([`ProbeFeatures`]): whether the tower's tokens
+//! carry what its pooled embedding lost.
 //!
 //! Memory stays bounded by one episode: the fit accumulates ZᵀZ and Zᵀy episode by
 //! episode (three passes over the training demos' low-dimensional channels and caches:
@@ -21,7 +24,7 @@ use serde::Serialize;
 
 use super::normalize::{image_key, RunningStats};
 use super::scene::{self, OBJECT_POSES};
-use crate::embed::cache::{embed_topic, CacheFile};
+use crate::embed::cache::{embed_topic, tap_topic, CacheFile};
 use crate::format::reader::PreparedFile;
 
 /// The targets probed unless asked for more.
@@ -86,10 +89,80 @@ impl ObjectTarget {
     }
 }
 
+/// What the probe reads of each camera's cache.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum ProbeFeatures {
+    /// The cached image embedding (`/embed/<camera>`): what the policy reads.
+    Embedding,
+    /// The tapped block's input tokens (`/tap/<camera>`, a cache made with
+    /// `--tap-block`): the class token and the mean of the patch tokens, 2·D per camera.
+    TapMean,
+    /// The tapped tokens with their spatial layout: the class token and the patch grid
+    /// average-pooled to G×G cells, (G² + 1)·D per camera.
+    TapGrid(usize),
+}
+
+impl ProbeFeatures {
+    /// `embedding`, `tap-mean`, `tap-grid:G`.
+    pub fn parse(s: &str) -> Result<ProbeFeatures, String> {
+        match s {
+            "embedding" => Ok(ProbeFeatures::Embedding),
+            "tap-mean" => Ok(ProbeFeatures::TapMean),
+            _ => match s.strip_prefix("tap-grid:").map(str::parse::<usize>) {
+                Some(Ok(g)) if g > 0 => Ok(ProbeFeatures::TapGrid(g)),
+                _ => Err(format!("`{s}` is none of embedding, tap-mean, tap-grid:G (G ≥ 1)")),
+            },
+        }
+    }
+
+    pub fn name(&self) -> String {
+        match self {
+            ProbeFeatures::Embedding => "embedding".into(),
+            ProbeFeatures::TapMean => "tap-mean".into(),
+            ProbeFeatures::TapGrid(g) => format!("tap-grid:{g}"),
+        }
+    }
+
+    /// One step's features from its tapped tokens (`n` tokens of width `d`, the class
+    /// token first, then a square patch grid in row-major order).
+    fn pool(&self, tokens: &[f32], n: usize, d: usize) -> Result<Vec<f32>, String> {
+        let patches = n.checked_sub(1).filter(|&p| p > 0).ok_or("no patch tokens")?;
+        let side = (patches as f64).sqrt().round() as usize;
+        if side * side != patches {
+            return Err(format!("{patches} patch tokens are not a square grid"));
+        }
+        let cells = match self {
+            ProbeFeatures::Embedding => return Ok(tokens.to_vec()),
+            ProbeFeatures::TapMean => 1,
+            ProbeFeatures::TapGrid(g) if *g <= side => *g,
+            ProbeFeatures::TapGrid(g) => {
+                return Err(format!("tap-grid:{g} is finer than the {side}×{side} patch grid"))
+            }
+        };
+        let mut out = tokens[..d].to_vec();
+        let mut cell = vec![0f32; cells * cells * d];
+        let mut count = vec![0usize; cells * cells];
+        for r in 0..side {
+            for c in 0..side {
+                let k = (r * cells / side) * cells + c * cells / side;
+                let t = &tokens[(1 + r * side + c) * d..(2 + r * side + c) * d];
+                cell[k * d..(k + 1) * d].iter_mut().zip(t).for_each(|(a, b)| *a += b);
+                count[k] += 1;
+            }
+        }
+        for (k, &m) in count.iter().enumerate() {
+            cell[k * d..(k + 1) * d].iter_mut().for_each(|a| *a /= m as f32);
+        }
+        out.extend(cell);
+        Ok(out)
+    }
+}
+
 pub struct ProbeOptions {
     pub train: Vec<ProbeFile>,
     pub heldout: Heldout,
     pub cameras: Vec<String>,
+    pub features: ProbeFeatures,
     pub targets: Vec<String>,
     /// Objects whose positions are probed after `targets`.
     pub objects: Vec<ObjectTarget>,
@@ -117,7 +190,10 @@ pub struct SplitSize {
 #[derive(Clone, Debug, Serialize)]
 pub struct ProbeReport {
     pub format: String,
+    /// The cameras' keys.
     pub features: Vec<String>,
+    /// What was read of each camera's cache ([`ProbeFeatures::name`]).
+    pub readout: String,
     pub feature_dim: usize,
     /// "alternate" or "files".
     pub heldout: String,
@@ -133,9 +209,10 @@ impl ProbeReport {
     pub fn table(&self) -> String {
         let f = |v: Option<f64>| v.map(|x| format!("{x:.3}")).unwrap_or_else(|| "–".into());
         let mut s = format!(
-            "ridge probe: {} features ({}), {} training steps ({} demos), {} held-out steps ({} demos, {})\n",
+            "ridge probe: {} features ({}, {}), {} training steps ({} demos), {} held-out steps ({} demos, {})\n",
             self.feature_dim,
             self.features.join(" + "),
+            self.readout,
             self.train.steps,
             self.train.episodes,
             self.test.steps,
@@ -200,6 +277,7 @@ fn open(files: &[ProbeFile], keep: impl Fn(usize) -> bool, objects: &[ObjectTarg
 
 struct Reader<'a> {
     cameras: &'a [String],
+    readout: ProbeFeatures,
     targets: &'a [String],
     /// Feature and target widths, set by the first episode read.
     widths: Option<(usize, Vec<usize>)>,
@@ -216,13 +294,41 @@ impl Reader<'_> {
                 .prepared
                 .key(camera)
                 .with_context(|| format!("{}: no `{camera}` channel (--camera names the cameras)", p.display()))?;
-            let topic = embed_topic(key);
-            let (shape, vals) = src.cache.read(ep, &topic)?;
-            if shape.len() != 2 || shape[0] != len {
-                bail!("{}: {topic} of episode {ep} is {shape:?}, expected [{len}, D]", src.file.cache.display());
-            }
-            fdim += shape[1];
-            per_cam.push((shape[1], vals));
+            let cache = src.file.cache.display();
+            let (w, vals) = match self.readout {
+                ProbeFeatures::Embedding => {
+                    let topic = embed_topic(key);
+                    let (shape, vals) = src.cache.read(ep, &topic)?;
+                    if shape.len() != 2 || shape[0] != len {
+                        bail!("{cache}: {topic} of episode {ep} is {shape:?}, expected [{len}, D]");
+                    }
+                    (shape[1], vals)
+                }
+                readout => {
+                    let topic = tap_topic(key);
+                    if !src.cache.topics().contains(&topic.as_str()) {
+                        bail!(
+                            "{cache}: no {topic} channel for --features {}\nhint: cache-embeddings --tap-block N caches a block's input tokens",
+                            readout.name()
+                        );
+                    }
+                    let (shape, vals) = src.cache.read(ep, &topic)?;
+                    if shape.len() != 3 || shape[0] != len {
+                        bail!("{cache}: {topic} of episode {ep} is {shape:?}, expected [{len}, N, D]");
+                    }
+                    let (n, d) = (shape[1], shape[2]);
+                    let mut pooled = Vec::new();
+                    for s in 0..len {
+                        let step = readout
+                            .pool(&vals[s * n * d..(s + 1) * n * d], n, d)
+                            .map_err(|e| anyhow::anyhow!("{cache}: {topic}: --features {}: {e}", readout.name()))?;
+                        pooled.extend(step);
+                    }
+                    (pooled.len() / len.max(1), pooled)
+                }
+            };
+            fdim += w;
+            per_cam.push((w, vals));
         }
         let mut features = Vec::with_capacity(len * fdim);
         for s in 0..len {
@@ -424,7 +530,12 @@ pub fn probe(opts: &ProbeOptions) -> anyhow::Result<ProbeReport> {
             test_size.steps
         );
     }
-    let reader = std::cell::RefCell::new(Reader { cameras: &opts.cameras, targets: &opts.targets, widths: None });
+    let reader = std::cell::RefCell::new(Reader {
+        cameras: &opts.cameras,
+        readout: opts.features,
+        targets: &opts.targets,
+        widths: None,
+    });
     let visitor = |split| visit(&reader, split);
     // the widths of the first training episode (every later one is checked against them)
     let first = train.iter().find(|s| !s.episodes.is_empty()).context("no training episode")?;
@@ -446,6 +557,7 @@ pub fn probe(opts: &ProbeOptions) -> anyhow::Result<ProbeReport> {
     let report = ProbeReport {
         format: PROBE_FORMAT.into(),
         features: opts.cameras.iter().map(|c| image_key(c)).collect(),
+        readout: opts.features.name(),
         feature_dim: widths.0,
         heldout: match opts.heldout {
             Heldout::Alternate => "alternate".into(),
@@ -490,6 +602,27 @@ mod tests {
                 EpisodeData { len, features, targets: vec![t0, t1] }
             })
             .collect()
+    }
+
+    #[test]
+    fn features_parse_and_pool_the_patch_grid() {
+        assert_eq!(ProbeFeatures::parse("embedding"), Ok(ProbeFeatures::Embedding));
+        assert_eq!(ProbeFeatures::parse("tap-mean"), Ok(ProbeFeatures::TapMean));
+        assert_eq!(ProbeFeatures::parse("tap-grid:2"), Ok(ProbeFeatures::TapGrid(2)));
+        for bad in ["tap-grid:0", "tap-grid:x", "tap", ""] {
+            assert!(ProbeFeatures::parse(bad).is_err(), "{bad}");
+        }
+        // class token 100, then a 4×4 grid whose token at (r, c) is r·4 + c (width 1)
+        let tokens: Vec<f32> = std::iter::once(100.0).chain((0..16).map(|i| i as f32)).collect();
+        assert_eq!(ProbeFeatures::TapMean.pool(&tokens, 17, 1).unwrap(), vec![100.0, 7.5]);
+        // 2×2 cells: mean of {0,1,4,5}, {2,3,6,7}, {8,9,12,13}, {10,11,14,15}
+        assert_eq!(ProbeFeatures::TapGrid(2).pool(&tokens, 17, 1).unwrap(), vec![100.0, 2.5, 4.5, 10.5, 12.5]);
+        assert_eq!(ProbeFeatures::TapGrid(4).pool(&tokens, 17, 1).unwrap()[1..], tokens[1..]);
+        assert!(ProbeFeatures::TapGrid(5).pool(&tokens, 17, 1).is_err());
+        assert!(ProbeFeatures::TapMean.pool(&tokens[..16], 16, 1).is_err(), "15 patches are not a grid");
+        // width 2: each dimension pooled on its own
+        let wide: Vec<f32> = (0..10).map(|i| i as f32).collect(); // class (0, 1), patches (2,3) (4,5) (6,7) (8,9)
+        assert_eq!(ProbeFeatures::TapMean.pool(&wide, 5, 2).unwrap(), vec![0.0, 1.0, 5.0, 6.0]);
     }
 
     #[test]

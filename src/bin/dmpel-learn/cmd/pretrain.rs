@@ -2,6 +2,7 @@
 
 use std::path::PathBuf;
 
+use dmpel::embed::clip::Readout;
 use dmpel::learn::pretrain::{self, Preset, PretrainOptions};
 
 use super::{check_min_std, DataArgs, OptimArgs};
@@ -33,6 +34,13 @@ pub struct Args {
     /// pixels in each direction, edges replicated (the release's random shift); 0: none
     #[arg(long, default_value_t = 0)]
     shift: usize,
+    /// What the image tower returns to the policy: `class` (the class token, CLIP's
+    /// pooled output) or `grid:G` (the class token and the patch tokens pooled to G×G
+    /// cells, each normalised, concatenated: (G²+1)·width values that keep where things
+    /// are; grid:8 keeps every patch of the cpu preset). Recorded in the checkpoint's
+    /// encoder configuration, so caches and the runtime read the same
+    #[arg(long, default_value = "class", value_parser = Readout::parse)]
+    readout: Readout,
     #[command(flatten)]
     optim: OptimArgs,
     /// Output checkpoint folder
@@ -58,6 +66,7 @@ pub fn run(a: Args) -> anyhow::Result<PathBuf> {
         min_std: a.min_std,
         state_loss: a.state_loss,
         shift: a.shift,
+        readout: a.readout,
         out: a.out,
         overwrite: a.overwrite,
         device: candle_core::Device::Cpu,

@@ -5,7 +5,7 @@ use std::path::PathBuf;
 
 use anyhow::Context;
 use dmpel::learn::data::Manifest;
-use dmpel::learn::probe::{self, Heldout, ObjectTarget, ProbeFile, ProbeOptions, DEFAULT_TARGETS};
+use dmpel::learn::probe::{self, Heldout, ObjectTarget, ProbeFeatures, ProbeFile, ProbeOptions, DEFAULT_TARGETS};
 
 use super::DataArgs;
 use crate::UsageError;
@@ -32,6 +32,12 @@ pub struct Args {
     /// Camera embeddings used as features (default: obs/agentview_rgb and obs/eye_in_hand_rgb)
     #[arg(long = "camera")]
     cameras: Vec<String>,
+    /// What is read of each camera's cache: `embedding` (the cached image embedding, what
+    /// the policy reads), `tap-mean` (the tapped block's input tokens, a cache made with
+    /// --tap-block: the class token and the patch tokens' mean) or `tap-grid:G` (the class
+    /// token and the patch tokens average-pooled to a G×G grid)
+    #[arg(long, default_value = "embedding", value_parser = ProbeFeatures::parse)]
+    features: ProbeFeatures,
     /// Ridge penalty per training sample on standardised features (λ = ridge·n)
     #[arg(long, default_value_t = 1e-3)]
     ridge: f64,
@@ -99,7 +105,8 @@ pub fn run(a: Args) -> anyhow::Result<PathBuf> {
             objects.push(o);
         }
     }
-    let opts = ProbeOptions { train, heldout, cameras, targets, objects, ridge: a.ridge, out: a.out };
+    let opts =
+        ProbeOptions { train, heldout, cameras, features: a.features, targets, objects, ridge: a.ridge, out: a.out };
     let report = probe::probe(&opts)?;
     print!("{}", report.table());
     Ok(opts.out)
