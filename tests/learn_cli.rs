@@ -1487,6 +1487,22 @@ fn probe_objects_and_pretraining_state_loss() {
     let o = learn(&["probe", "--manifest", s(&manifest), "--features", "tap-mean", "-o", s(&out)]);
     let err = common::stderr(&o);
     assert!(!o.status.success() && err.contains("/tap/obs/") && err.contains("--tap-block"), "{err}");
+    // the tap path reads the class token: a grid encoder is refused, naming both
+    let o = learn(&[
+        "lifelong",
+        "--manifest",
+        s(&gm),
+        "--pretrained",
+        s(&grid),
+        "--tap-block",
+        "1",
+        "--epochs",
+        "1",
+        "-o",
+        s(&root.join("tap-grid")),
+    ]);
+    let err = common::stderr(&o);
+    assert!(!o.status.success() && err.contains("tap block 1") && err.contains("grid:2"), "{err}");
     let o = learn(&["pretrain", "--manifest", s(&manifest), "--readout", "grid:9", "-o", s(&root.join("bad"))]);
     let err = common::stderr(&o);
     assert!(!o.status.success() && err.contains("--readout grid:9") && err.contains("8×8"), "{err}");

@@ -27,7 +27,6 @@ pub const CACHE_FORMAT_VERSION: &str = "1";
 /// Metadata record holding the encoder identity and preprocessing.
 pub const EMBED_RECORD: &str = "dmpel.embeddings";
 pub const INSTRUCTION_TOPIC: &str = "/embed/instruction";
-/// What the vectors are, recorded in the cache.
 /// What a cache's image embedding holds, as its metadata says it.
 pub fn image_embedding(readout: Readout) -> String {
     match readout {
@@ -38,6 +37,7 @@ pub fn image_embedding(readout: Readout) -> String {
         ),
     }
 }
+/// What the text vector is, recorded in the cache.
 pub const TEXT_EMBEDDING: &str =
     "text_projection of the text_model output at the first end-of-text token, projection_dim values";
 
