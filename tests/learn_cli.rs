@@ -1488,19 +1488,7 @@ fn probe_objects_and_pretraining_state_loss() {
     let err = common::stderr(&o);
     assert!(!o.status.success() && err.contains("/tap/obs/") && err.contains("--tap-block"), "{err}");
     // the tap path reads the class token: a grid encoder is refused, naming both
-    let o = learn(&[
-        "lifelong",
-        "--manifest",
-        s(&gm),
-        "--pretrained",
-        s(&grid),
-        "--tap-block",
-        "1",
-        "--epochs",
-        "1",
-        "-o",
-        s(&root.join("tap-grid")),
-    ]);
+    let o = lifelong_from(&grid, &gm, "dmpel", &root.join("tap-grid"), &["--tap-block", "1"]);
     let err = common::stderr(&o);
     assert!(!o.status.success() && err.contains("tap block 1") && err.contains("grid:2"), "{err}");
     let o = learn(&["pretrain", "--manifest", s(&manifest), "--readout", "grid:9", "-o", s(&root.join("bad"))]);

@@ -14,6 +14,7 @@ use candle_core::{DType, Device, IndexOp, Module, Tensor};
 use candle_nn::{linear, linear_no_bias, Linear, VarBuilder};
 use serde::{Deserialize, Serialize};
 
+pub use super::readout::Readout;
 use crate::rng::SplitMix64;
 
 /// Sizes of the image tower (HF `vision_config`). Defaults: ViT-B/16.
@@ -32,91 +33,6 @@ pub struct VisionConfig {
     /// What the tower returns as its embedding (dmpel's own field; absent: the class token).
     #[serde(skip_serializing_if = "Readout::is_class")]
     pub readout: Readout,
-}
-
-/// What the image tower returns as its embedding (`vision_config.readout`).
-#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(try_from = "String", into = "String")]
-pub enum Readout {
-    /// The class token after `post_layernorm` (HF's `pooler_output`): D values.
-    #[default]
-    Class,
-    /// The class token and the patch tokens average-pooled to G×G cells, each after
-    /// `post_layernorm`, concatenated: (G² + 1)·D values that keep the spatial layout
-    /// (`grid:G`; G = the patch grid's side keeps every patch token).
-    Grid(usize),
-}
-
-impl Readout {
-    pub fn is_class(&self) -> bool {
-        *self == Readout::Class
-    }
-
-    /// `class` or `grid:G` (G ≥ 1).
-    pub fn parse(s: &str) -> Result<Readout, String> {
-        match s {
-            "class" => Ok(Readout::Class),
-            _ => match s.strip_prefix("grid:").map(str::parse::<usize>) {
-                Some(Ok(g)) if g > 0 => Ok(Readout::Grid(g)),
-                _ => Err(format!("readout `{s}` is neither `class` nor `grid:G` (G ≥ 1)")),
-            },
-        }
-    }
-
-    pub fn name(&self) -> String {
-        match self {
-            Readout::Class => "class".into(),
-            Readout::Grid(g) => format!("grid:{g}"),
-        }
-    }
-
-    /// Tokens in the embedding: 1, or G² + 1.
-    pub fn tokens(&self) -> usize {
-        match self {
-            Readout::Class => 1,
-            Readout::Grid(g) => g * g + 1,
-        }
-    }
-
-    /// (tokens, g² + 1): row 0 picks the class token, row 1 + k averages the patch tokens
-    /// of cell k (row-major cells over a row-major `g`×`g` patch grid).
-    fn pool_matrix(&self, g: usize) -> Result<Vec<f32>, String> {
-        let cells = match *self {
-            Readout::Class => 0,
-            Readout::Grid(c) if c <= g => c,
-            Readout::Grid(c) => return Err(format!("readout grid:{c} is finer than the {g}×{g} patch grid")),
-        };
-        let n = g * g + 1;
-        let mut m = vec![0f32; self.tokens() * n];
-        m[0] = 1.0;
-        let mut count = vec![0usize; cells * cells];
-        let cell = |r: usize, c: usize| (r * cells / g) * cells + c * cells / g;
-        for r in 0..g {
-            for c in 0..g {
-                count[cell(r, c)] += 1;
-            }
-        }
-        for r in 0..g {
-            for c in 0..g {
-                let k = cell(r, c);
-                m[(1 + k) * n + 1 + r * g + c] = 1.0 / count[k] as f32;
-            }
-        }
-        Ok(m)
-    }
-}
-
-impl From<Readout> for String {
-    fn from(r: Readout) -> String {
-        r.name()
-    }
-}
-
-impl TryFrom<String> for Readout {
-    type Error = String;
-    fn try_from(s: String) -> Result<Readout, String> {
-        Readout::parse(&s)
-    }
 }
 
 impl VisionConfig {

@@ -6,6 +6,7 @@
 pub mod cache;
 pub mod clip;
 pub mod preprocess;
+pub mod readout;
 pub mod tokenizer;
 
 use std::collections::BTreeMap;

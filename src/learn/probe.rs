@@ -25,6 +25,7 @@ use serde::Serialize;
 use super::normalize::{image_key, RunningStats};
 use super::scene::{self, OBJECT_POSES};
 use crate::embed::cache::{embed_topic, tap_topic, CacheFile};
+use crate::embed::readout::{GridPool, Readout};
 use crate::format::reader::PreparedFile;
 
 /// The targets probed unless asked for more.
@@ -108,8 +109,8 @@ impl ProbeFeatures {
         match s {
             "embedding" => Ok(ProbeFeatures::Embedding),
             "tap-mean" => Ok(ProbeFeatures::TapMean),
-            _ => match s.strip_prefix("tap-grid:").map(str::parse::<usize>) {
-                Some(Ok(g)) if g > 0 => Ok(ProbeFeatures::TapGrid(g)),
+            _ => match s.strip_prefix("tap-").map(Readout::parse) {
+                Some(Ok(Readout::Grid(g))) => Ok(ProbeFeatures::TapGrid(g)),
                 _ => Err(format!("`{s}` is none of embedding, tap-mean, tap-grid:G (G ≥ 1)")),
             },
         }
@@ -123,38 +124,14 @@ impl ProbeFeatures {
         }
     }
 
-    /// One step's features from its tapped tokens (`n` tokens of width `d`, the class
-    /// token first, then a square patch grid in row-major order).
-    fn pool(&self, tokens: &[f32], n: usize, d: usize) -> Result<Vec<f32>, String> {
-        let patches = n.checked_sub(1).filter(|&p| p > 0).ok_or("no patch tokens")?;
-        let side = (patches as f64).sqrt().round() as usize;
-        if side * side != patches {
-            return Err(format!("{patches} patch tokens are not a square grid"));
+    /// The pooling of `n` tapped tokens (the class token, then a square patch grid);
+    /// `None` for the embedding, which is read as it is.
+    fn pool(&self, n: usize) -> Result<Option<GridPool>, String> {
+        match self {
+            ProbeFeatures::Embedding => Ok(None),
+            ProbeFeatures::TapMean => GridPool::new(n, 1).map(Some),
+            ProbeFeatures::TapGrid(g) => GridPool::new(n, *g).map(Some),
         }
-        let cells = match self {
-            ProbeFeatures::Embedding => return Ok(tokens.to_vec()),
-            ProbeFeatures::TapMean => 1,
-            ProbeFeatures::TapGrid(g) if *g <= side => *g,
-            ProbeFeatures::TapGrid(g) => {
-                return Err(format!("tap-grid:{g} is finer than the {side}×{side} patch grid"))
-            }
-        };
-        let mut out = tokens[..d].to_vec();
-        let mut cell = vec![0f32; cells * cells * d];
-        let mut count = vec![0usize; cells * cells];
-        for r in 0..side {
-            for c in 0..side {
-                let k = (r * cells / side) * cells + c * cells / side;
-                let t = &tokens[(1 + r * side + c) * d..(2 + r * side + c) * d];
-                cell[k * d..(k + 1) * d].iter_mut().zip(t).for_each(|(a, b)| *a += b);
-                count[k] += 1;
-            }
-        }
-        for (k, &m) in count.iter().enumerate() {
-            cell[k * d..(k + 1) * d].iter_mut().for_each(|a| *a /= m as f32);
-        }
-        out.extend(cell);
-        Ok(out)
     }
 }
 
@@ -317,14 +294,15 @@ impl Reader<'_> {
                         bail!("{cache}: {topic} of episode {ep} is {shape:?}, expected [{len}, N, D]");
                     }
                     let (n, d) = (shape[1], shape[2]);
-                    let mut pooled = Vec::new();
-                    for s in 0..len {
-                        let step = readout
-                            .pool(&vals[s * n * d..(s + 1) * n * d], n, d)
-                            .map_err(|e| anyhow::anyhow!("{cache}: {topic}: --features {}: {e}", readout.name()))?;
-                        pooled.extend(step);
+                    let pool = readout
+                        .pool(n)
+                        .map_err(|e| anyhow::anyhow!("{cache}: {topic}: --features {}: {e}", readout.name()))?
+                        .context("tapped tokens are pooled")?;
+                    let mut pooled = Vec::with_capacity(len * pool.width(d));
+                    for step in vals.chunks_exact(n * d) {
+                        pool.pool_into(step, d, &mut pooled);
                     }
-                    (pooled.len() / len.max(1), pooled)
+                    (pool.width(d), pooled)
                 }
             };
             fdim += w;
@@ -612,17 +590,22 @@ mod tests {
         for bad in ["tap-grid:0", "tap-grid:x", "tap", ""] {
             assert!(ProbeFeatures::parse(bad).is_err(), "{bad}");
         }
+        let pool = |f: ProbeFeatures, tokens: &[f32], n: usize, d: usize| -> Result<Vec<f32>, String> {
+            let mut out = Vec::new();
+            f.pool(n)?.expect("a tap pooling").pool_into(tokens, d, &mut out);
+            Ok(out)
+        };
         // class token 100, then a 4×4 grid whose token at (r, c) is r·4 + c (width 1)
         let tokens: Vec<f32> = std::iter::once(100.0).chain((0..16).map(|i| i as f32)).collect();
-        assert_eq!(ProbeFeatures::TapMean.pool(&tokens, 17, 1).unwrap(), vec![100.0, 7.5]);
+        assert_eq!(pool(ProbeFeatures::TapMean, &tokens, 17, 1).unwrap(), vec![100.0, 7.5]);
         // 2×2 cells: mean of {0,1,4,5}, {2,3,6,7}, {8,9,12,13}, {10,11,14,15}
-        assert_eq!(ProbeFeatures::TapGrid(2).pool(&tokens, 17, 1).unwrap(), vec![100.0, 2.5, 4.5, 10.5, 12.5]);
-        assert_eq!(ProbeFeatures::TapGrid(4).pool(&tokens, 17, 1).unwrap()[1..], tokens[1..]);
-        assert!(ProbeFeatures::TapGrid(5).pool(&tokens, 17, 1).is_err());
-        assert!(ProbeFeatures::TapMean.pool(&tokens[..16], 16, 1).is_err(), "15 patches are not a grid");
+        assert_eq!(pool(ProbeFeatures::TapGrid(2), &tokens, 17, 1).unwrap(), vec![100.0, 2.5, 4.5, 10.5, 12.5]);
+        assert_eq!(pool(ProbeFeatures::TapGrid(4), &tokens, 17, 1).unwrap()[1..], tokens[1..]);
+        assert!(pool(ProbeFeatures::TapGrid(5), &tokens, 17, 1).is_err());
+        assert!(pool(ProbeFeatures::TapMean, &tokens[..16], 16, 1).is_err(), "15 patches are not a grid");
         // width 2: each dimension pooled on its own
         let wide: Vec<f32> = (0..10).map(|i| i as f32).collect(); // class (0, 1), patches (2,3) (4,5) (6,7) (8,9)
-        assert_eq!(ProbeFeatures::TapMean.pool(&wide, 5, 2).unwrap(), vec![0.0, 1.0, 5.0, 6.0]);
+        assert_eq!(pool(ProbeFeatures::TapMean, &wide, 5, 2).unwrap(), vec![0.0, 1.0, 5.0, 6.0]);
     }
 
     #[test]
