@@ -56,12 +56,9 @@ fn dispatch(cli: Cli) -> anyhow::Result<PathBuf> {
 }
 
 fn main() -> ExitCode {
-    // candle's CPU thread pool spins on barriers between small ops; with two cores (and
-    // the simulator's workers beside it) one thread is several times faster for these
-    // model sizes (benches/learn.rs). An explicit CANDLE_NUM_THREADS wins.
-    if std::env::var_os("CANDLE_NUM_THREADS").is_none() {
-        std::env::set_var("CANDLE_NUM_THREADS", "1");
-    }
+    // candle's thread counts are its own defaults (one per available core) unless
+    // CANDLE_NUM_THREADS / RAYON_NUM_THREADS say otherwise: a one-thread element-wise pool
+    // was no faster for the `cpu` preset and 11% slower for `paper` (README, "Benchmarks").
     match dispatch(Cli::parse()) {
         Ok(p) => {
             println!("{}", p.display());
