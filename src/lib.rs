@@ -15,6 +15,7 @@ pub mod ops;
 pub mod report;
 pub mod results;
 pub mod rng;
+pub mod threads;
 
 /// The memory allocator every dmpel program installs (`#[global_allocator] static A:
 /// dmpel::Allocator = dmpel::Allocator;` in each binary, benchmark and the Python module):

@@ -56,9 +56,8 @@ fn dispatch(cli: Cli) -> anyhow::Result<PathBuf> {
 }
 
 fn main() -> ExitCode {
-    // candle's thread counts are its own defaults (one per available core) unless
-    // CANDLE_NUM_THREADS / RAYON_NUM_THREADS say otherwise: a one-thread element-wise pool
-    // was no faster for the `cpu` preset and 11% slower for `paper` (README, "Benchmarks").
+    // a one-thread element-wise pool unless CANDLE_NUM_THREADS says otherwise (dmpel::threads)
+    dmpel::threads::apply_learner_default();
     match dispatch(Cli::parse()) {
         Ok(p) => {
             println!("{}", p.display());
