@@ -7,7 +7,7 @@
 //! take the cores from the ones doing the work: with three lifelong runs side by side an
 //! epoch took about 30 s with candle's default pool and 3.2 s with a one-thread pool.
 //! Alone on a quiet machine the one-thread pool costs nothing on the `cpu` preset and
-//! about 11% on `paper` (README, "Benchmarks").
+//! up to about 11% on `paper` (README, "Thread pools").
 
 /// Sets `CANDLE_NUM_THREADS=1` unless the user set it: the learner's default, applied by
 /// `dmpel-learn` and by `benches/learn.rs` before any tensor op, so the benchmark times
