@@ -13,9 +13,9 @@
 /// `dmpel-learn` and by `benches/learn.rs` before any tensor op, so the benchmark times
 /// what the program runs. Returns the value in effect.
 pub fn apply_learner_default() -> String {
-    match std::env::var("CANDLE_NUM_THREADS") {
-        Ok(v) => v,
-        Err(_) => {
+    match std::env::var_os("CANDLE_NUM_THREADS") {
+        Some(v) => v.to_string_lossy().into_owned(),
+        None => {
             // Called first thing in main, before any other thread exists.
             std::env::set_var("CANDLE_NUM_THREADS", "1");
             "1".to_string()
