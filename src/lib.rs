@@ -1,6 +1,7 @@
 //! dmpel: lifelong robot learning (DMPEL and baselines) on LIBERO and LeRobot data
 //! stored as MCAP. See ARCHITECTURE.md for the map of modules.
 
+pub mod alloc;
 pub mod atomic;
 pub mod check;
 pub mod convert;

@@ -67,6 +67,11 @@ pub struct Results {
     /// `activation[K][m][j]`: mean coefficient of expert j of sub-module m on task K's data.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub activation: Option<Vec<Vec<Vec<f64>>>>,
+    /// DMPEL: `routing[l][m][j]`, the router after the last finished task (after its
+    /// coefficient replay): mean coefficient of expert j of sub-module m on task l's
+    /// replay samples. Whether one router routes different tasks to different experts.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub routing: Option<Vec<Vec<Vec<f64>>>>,
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub trajectory: Option<Trajectory>,
     /// Mean training loss per task and epoch.

@@ -849,6 +849,34 @@ fn replay_holds_the_kept_checkpoints_coefficients() {
         }
     }
     let res = read_json(&run.join("results.json"));
+    // the routing table: the last task's router on every task's replay samples, as the
+    // test computes it from the saved files; its own task's row is that task's activation
+    let last = run.join("task-02");
+    let (meta, loaded) = load_lifelong(&last, &Device::Cpu).expect("load");
+    let router = loaded.router.expect("router");
+    let routing = res["routing"].as_array().expect("routing in results.json");
+    assert_eq!(routing.len(), 3);
+    assert_eq!(res["routing"], read_json(&last.join("state.json"))["routing"]);
+    for (l, per_module) in routing.iter().enumerate() {
+        let b = ReplayBuffer::read(run.join(format!("task-{l:02}")).join("replay.mcap")).expect("replay");
+        let (r, _) = b.tensors(meta.experts, &Device::Cpu).expect("tensors");
+        let pred: Vec<Vec<f32>> = router.forward(&r, None).expect("router").to_vec2().expect("p");
+        let d = meta.experts;
+        for (g, row) in per_module.as_array().expect("sub-modules").iter().enumerate() {
+            let row = row.as_array().expect("row");
+            assert_eq!(row.len(), d, "routing[{l}][{g}]");
+            for (j, v) in row.iter().enumerate() {
+                let mean = pred.iter().map(|p| p[g * d + j] as f64).sum::<f64>() / pred.len() as f64;
+                assert!((v.as_f64().expect("number") - mean).abs() < 1e-4, "routing[{l}][{g}][{j}]");
+            }
+        }
+    }
+    for (g, row) in res["activation"][2].as_array().expect("activation").iter().enumerate() {
+        for (j, v) in row.as_array().expect("row").iter().enumerate() {
+            let r = res["routing"][2][g][j].as_f64().expect("routing");
+            assert!((v.as_f64().expect("number") - r).abs() < 1e-2, "task 2: routing and activation [{g}][{j}]");
+        }
+    }
     let gn = res["grad_norm"].as_array().expect("grad_norm in results.json");
     assert_eq!(gn.len(), 3);
     assert!(gn[0][0]["steps"].as_u64().expect("steps") > 0 && gn[0][0]["max"].as_f64().expect("max") > 0.0);

@@ -57,6 +57,14 @@ fn dmpel_json() -> Value {
     let activation: Vec<Vec<Vec<f64>>> = (1..=3)
         .map(|d| (0..6).map(|m| (0..d).map(|j| ((m + j) % 4) as f64 * 0.25 + 0.1).collect()).collect())
         .collect();
+    // the router after task 2 on each task's samples: three experts everywhere
+    let routing: Vec<Vec<Vec<f64>>> = (0..3)
+        .map(|l| {
+            (0..6)
+                .map(|m| (0..3).map(|j| if j == l && m != 5 { 1.5 } else { 0.2 + 0.1 * j as f64 }).collect())
+                .collect()
+        })
+        .collect();
     // 20 steps of (M = 6, D = 3) coefficients, row-major.
     let steps: Vec<Vec<f64>> =
         (0..20).map(|s| (0..18).map(|i| ((s * 7 + i * 3) % 11) as f64 / 5.5).collect()).collect();
@@ -66,6 +74,7 @@ fn dmpel_json() -> Value {
         "replay_bytes": [4096, 8192, 12288],
         "er_bytes": [1_000_000, 2_000_000, 3_000_000],
         "activation": activation,
+        "routing": routing,
         "trajectory": {"task": 2, "init_state": 25, "coefficients": steps},
     });
     merge(&mut v, extra);
@@ -214,9 +223,9 @@ fn figures_parse_and_have_one_element_per_datum() {
             svgs += 1;
         }
     }
-    // dmpel: matrix, curves, activation, trajectory, storage, wall; er: matrix, curves,
-    // storage, wall; multitask: matrix, curves, wall; the main job's stages.
-    assert_eq!(svgs, 6 + 4 + 3 + 1);
+    // dmpel: matrix, curves, activation, routing, trajectory, storage, wall; er: matrix,
+    // curves, storage, wall; multitask: matrix, curves, wall; the main job's stages.
+    assert_eq!(svgs, 7 + 4 + 3 + 1);
 
     let d = "run-01-dmpel";
     assert_eq!(count_class(&read(&format!("{d}/matrix.svg")), "cell"), 6); // 1 + 2 + 3
@@ -226,6 +235,7 @@ fn figures_parse_and_have_one_element_per_datum() {
     assert_eq!(count_class(&curves, "report"), 3);
     assert_eq!(count_class(&curves, "held"), 2); // e* = 2, 0, 4: task 2's best is the last epoch
     assert_eq!(count_class(&read(&format!("{d}/activation.svg")), "cell"), 6 * (1 + 2 + 3));
+    assert_eq!(count_class(&read(&format!("{d}/routing.svg")), "cell"), 6 * 3 * 3);
     assert_eq!(count_class(&read(&format!("{d}/trajectory.svg")), "line"), 6 * 3);
     assert_eq!(count_class(&read(&format!("{d}/storage.svg")), "bar"), 3 + 3);
     assert_eq!(count_class(&read(&format!("{d}/wall.svg")), "bar"), 3);
@@ -248,9 +258,22 @@ fn figures_parse_and_have_one_element_per_datum() {
         assert!(matrix.contains(&format!(">{v}</text>")), "{v} missing");
     }
     let md = std::fs::read_to_string(out.join("report.md")).unwrap();
-    for link in ["plots/run-01-dmpel/matrix.svg", "plots/run-01-dmpel/trajectory.svg", "plots/stages.svg"] {
+    for link in [
+        "plots/run-01-dmpel/matrix.svg",
+        "plots/run-01-dmpel/routing.svg",
+        "plots/run-01-dmpel/trajectory.svg",
+        "plots/stages.svg",
+    ] {
         assert!(md.contains(&format!("({link})")), "{link} not linked");
     }
+    // the fixture's routing: own experts 1.5 except in the head (0.2, 0.3, 0.4); earlier
+    // and later experts 0.2 + 0.1·j
+    assert!(
+        md.contains(
+            "on the task's own expert 1.300, on experts added before it 0.233, on experts added after it 0.367"
+        ),
+        "{md}"
+    );
 }
 
 fn expect_field_error(dir: &Path, name: &str, v: &Value, field: &str) -> String {
@@ -336,6 +359,14 @@ fn bad_results_name_the_file_and_the_field() {
     let mut v = dmpel_json();
     v["activation"][1][4] = json!([0.1, 0.2, 0.3]); // three coefficients, two experts at task 1
     expect_field_error(dir, "activation", &v, "activation[1][4]");
+
+    let mut v = dmpel_json();
+    v["routing"][0][2] = json!([0.1, 0.2, 0.3, 0.4]); // four coefficients, three experts after task 2
+    expect_field_error(dir, "routing", &v, "routing[0][2]");
+
+    let mut v = dmpel_json();
+    v["routing"].as_array_mut().unwrap().pop(); // two tasks' rows for three finished tasks
+    expect_field_error(dir, "routing", &v, "routing");
 
     let mut v = dmpel_json();
     v["trajectory"]["coefficients"][3] = json!(vec![0.5; 17]);

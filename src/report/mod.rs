@@ -4,7 +4,7 @@
 //! | module | what it is |
 //! |---|---|
 //! | [`results`] | the `results.json` loader and its checks (the serde types are [`crate::results`]'s, shared with the learner) |
-//! | [`plots`] | the figures: success matrix, learning curves, expert activation, coefficient trajectory, storage, wall time |
+//! | [`plots`] | the figures: success matrix, learning curves, expert activation (also the last router's routing of every task), coefficient trajectory, storage, wall time |
 //! | [`svg`] | a small SVG writer |
 //!
 //! Output: `OUT/report.md` and `OUT/plots/` (one folder per run, `stages.svg`). Every
@@ -316,6 +316,29 @@ fn run_section(md: &mut String, files: &mut Vec<(PathBuf, String)>, index: usize
         let _ =
             writeln!(md, "### Expert activation per sub-module\n\n![expert activation]({})\n", link("activation.svg"));
     }
+    if let Some(routing) = &r.routing {
+        files.push((dir.join("routing.svg"), plots::activation_panels(names, routing)));
+        let own = match routing_summary(routing) {
+            [earlier, Some(own), later] => {
+                let mean = |c: Option<f64>| c.map_or("—".to_string(), |c| format!("{c:.3}"));
+                format!(
+                    " Mean coefficient over tasks and sub-modules: on the task's own expert {own:.3}, on experts \
+                     added before it {}, on experts added after it {} (near 0: later tasks' experts stay out of \
+                     the task).",
+                    mean(earlier),
+                    mean(later)
+                )
+            }
+            _ => String::new(),
+        };
+        let _ = writeln!(
+            md,
+            "### Routing after the last task\n\nThe router as saved after the last finished task (after its coefficient \
+             replay): its mean coefficient per expert on each task's replay samples (rows: tasks; expert l was added \
+             at task l).{own}\n\n![routing]({})\n",
+            link("routing.svg")
+        );
+    }
     if let Some(t) = &r.trajectory {
         let id = r.task_ids.get(t.task).map_or("—".into(), u32::to_string);
         let name = r.tasks.get(t.task).map_or(String::new(), |n| format!(": {n}"));
@@ -449,4 +472,40 @@ fn starts_with_mark(path: &Path) -> Result<bool, ReportError> {
         .and_then(|f| f.take(REPORT_MARK.len() as u64).read_to_end(&mut head))
         .map_err(|source| ReportError::Read { path: path.to_path_buf(), source })?;
     Ok(head == REPORT_MARK.as_bytes())
+}
+
+/// Mean coefficients of a routing table by where the expert sits relative to the task
+/// of the row: `(earlier, own, later)` over every (task l, sub-module, expert j) entry
+/// with j < l, j = l and j > l (expert j was added at task j). None for a class without
+/// entries; rows shorter than their task's index (renumbered by pruning) are skipped.
+fn routing_summary(routing: &[Vec<Vec<f64>>]) -> [Option<f64>; 3] {
+    let mut acc = [(0.0, 0usize); 3];
+    for (l, per_module) in routing.iter().enumerate() {
+        for row in per_module.iter().filter(|row| row.len() > l) {
+            for (j, &c) in row.iter().enumerate() {
+                let class = &mut acc[(j.cmp(&l) as i8 + 1) as usize];
+                class.0 += c;
+                class.1 += 1;
+            }
+        }
+    }
+    acc.map(|(sum, n)| (n > 0).then(|| sum / n as f64))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::routing_summary;
+
+    #[test]
+    fn routing_summary_splits_coefficients_by_the_experts_age_relative_to_the_task() {
+        // two sub-modules, two tasks, two experts: task 0's rows give expert 1 (added
+        // later) 0.1 and 0.3; task 1's give expert 0 (earlier) 0.5 and 1.5
+        let routing = vec![vec![vec![1.0, 0.1], vec![2.0, 0.3]], vec![vec![0.5, 1.0], vec![1.5, 0.4]]];
+        let [earlier, own, later] = routing_summary(&routing);
+        let close = |a: Option<f64>, b: f64| a.is_some_and(|a| (a - b).abs() < 1e-12);
+        assert!(close(earlier, 1.0) && close(own, (1.0 + 2.0 + 1.0 + 0.4) / 4.0) && close(later, 0.2));
+        // one task: no later or earlier experts; rows shorter than their task's index skip
+        assert_eq!(routing_summary(&[vec![vec![1.5]]]), [None, Some(1.5), None]);
+        assert_eq!(routing_summary(&[vec![], vec![vec![1.0]]]), [None, None, None]);
+    }
 }

@@ -3,7 +3,7 @@
 //! are [`crate::results`]'s, shared with the learner that writes the file.
 //!
 //! Unknown keys are ignored; the fields a method may not have (`submodules`, `experts`,
-//! `replay_bytes`, `er_bytes`, `storage_bytes`, `activation`, `trajectory`) are optional,
+//! `replay_bytes`, `er_bytes`, `storage_bytes`, `activation`, `routing`, `trajectory`) are optional,
 //! and so is the closed-loop evaluation (`matrix`, `report_episodes`): a run without it
 //! loads without metrics. A run that is still going (fewer finished tasks than `tasks`)
 //! loads as a partial run: its metrics cover the finished tasks.
@@ -163,12 +163,13 @@ fn check(r: &Results) -> Checked<usize> {
             count(field, n, finished)?;
         }
     }
-    let needs_submodules = r.experts.is_some() || r.activation.is_some() || r.trajectory.is_some();
+    let needs_submodules =
+        r.experts.is_some() || r.activation.is_some() || r.routing.is_some() || r.trajectory.is_some();
     let m = match &r.submodules {
         Some(names) if names.is_empty() => return bad("submodules", "empty"),
         Some(names) => names.len(),
         None if needs_submodules => {
-            return bad("submodules", "missing, but experts, activation or trajectory is given")
+            return bad("submodules", "missing, but experts, activation, routing or trajectory is given")
         }
         None => 0,
     };
@@ -190,6 +191,28 @@ fn check(r: &Results) -> Checked<usize> {
                 if let Some(d) = r.experts.as_ref().and_then(|e| e.get(k)).and_then(|e| e.get(j)) {
                     if row.len() > *d as usize {
                         return bad(at, format!("{} coefficients but experts[{k}][{j}] = {d}", row.len()));
+                    }
+                }
+                for (i, &c) in row.iter().enumerate() {
+                    coefficient(format!("{at}[{i}]"), c)?;
+                }
+            }
+        }
+    }
+    if let Some(routing) = &r.routing {
+        // the router after the last finished task, on each finished task's samples
+        count("routing", routing.len(), finished)?;
+        let last = finished.checked_sub(1).and_then(|k| r.experts.as_ref().and_then(|e| e.get(k)));
+        for (l, per_module) in routing.iter().enumerate() {
+            count(&format!("routing[{l}]"), per_module.len(), m)?;
+            for (j, row) in per_module.iter().enumerate() {
+                let at = format!("routing[{l}][{j}]");
+                if row.is_empty() {
+                    return bad(at, "no experts");
+                }
+                if let Some(d) = last.and_then(|e| e.get(j)) {
+                    if row.len() > *d as usize {
+                        return bad(at, format!("{} coefficients but the last task has {d} experts", row.len()));
                     }
                 }
                 for (i, &c) in row.iter().enumerate() {

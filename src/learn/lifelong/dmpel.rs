@@ -1,6 +1,7 @@
 //! DMPEL after a task's epochs (METHOD.md §5): the task's replay samples and expert
 //! activations under the KEPT router, coefficient replay of every task's samples so far
-//! on the router, and pruning of experts whose accumulated coefficient is at most ξ.
+//! on the router, how the replayed router routes each of those tasks, and pruning of
+//! experts whose accumulated coefficient is at most ξ.
 
 use anyhow::Context;
 use candle_core::{Device, Var};
@@ -73,6 +74,7 @@ pub fn replay(
     let replay_bytes = buffer.payload_bytes();
     let router = st.router.as_mut().context("router")?;
     ts.replay_loss = coefficient_replay(router, &buffer, sizes, ctx.cfg, seed, &ctx.dev)?;
+    ts.routing = routing(router, &buffer, sizes, slot + 1, ctx.cfg.batch, &ctx.dev)?;
     (ctx.log)(format!(
         "  coefficient replay: {} samples ({} bytes), loss {:.5} -> {:.5}",
         buffer.len(),
@@ -115,6 +117,39 @@ fn coefficient_replay(
         losses.push(sum / per_epoch as f64);
     }
     Ok(losses)
+}
+
+/// How `router` routes each task: its mean clean coefficient per sub-module and expert
+/// on task l's replay samples, `[l][sub-module][expert]` for l in `0..tasks` (zeros for a
+/// task without samples). Called after coefficient replay, so it is the saved router's
+/// routing of every task so far (before this task's pruning, if any).
+fn routing(
+    router: &Router,
+    buffer: &ReplayBuffer,
+    sizes: &[usize],
+    tasks: usize,
+    batch: usize,
+    dev: &Device,
+) -> anyhow::Result<Vec<Vec<Vec<f64>>>> {
+    let mut per_task: Vec<Vec<usize>> = vec![Vec::new(); tasks];
+    for (i, s) in buffer.samples().iter().enumerate() {
+        if let Some(v) = per_task.get_mut(s.task as usize) {
+            v.push(i);
+        }
+    }
+    per_task
+        .iter()
+        .map(|indices| {
+            let mut a = Activation::new(sizes);
+            for chunk in indices.chunks(batch.max(1)) {
+                let (r, _) = buffer.batch_sized(chunk, sizes, dev)?;
+                for c in router.forward(&r, None)?.to_vec2::<f32>()? {
+                    a.add_coefficients(&c);
+                }
+            }
+            Ok(a.means())
+        })
+        .collect()
 }
 
 /// Pruning (METHOD.md §5.5), every `prune_every` tasks when a threshold ξ is set: the

@@ -119,6 +119,7 @@ fn build_results(
             .then(|| u64s(|s| s.storage_bytes)),
         activation: matches!(cfg.method, Method::Dmpel | Method::L2m)
             .then(|| states.iter().map(|s| s.activation.clone()).collect()),
+        routing: states.last().filter(|s| dmpel && !s.routing.is_empty()).map(|s| s.routing.clone()),
         // the report evaluation after the last finished task records the episode
         trajectory: if dmpel { reports.last().and_then(EvalReport::trajectory) } else { None },
         losses: Some(per_task(|s| s.losses.clone())),
