@@ -32,6 +32,8 @@ fn best(reps: usize, mut f: impl FnMut() -> candle_core::Result<()>) -> candle_c
 }
 
 fn main() -> candle_core::Result<()> {
+    // what dmpel-data cache-embeddings runs with (an explicit RAYON_NUM_THREADS wins)
+    dmpel::threads::pin_matmul_threads();
     let dev = Device::Cpu;
     let batch = env("DMPEL_BENCH_BATCH", 32);
     let reps = env("DMPEL_BENCH_REPS", 5);

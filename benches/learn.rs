@@ -46,8 +46,9 @@ fn policy_flops(c: &PolicyConfig, experts: usize) -> f64 {
 fn main() -> anyhow::Result<()> {
     // the thread pools dmpel-learn runs with (an explicit CANDLE_NUM_THREADS wins)
     let pool = dmpel::threads::apply_learner_default();
+    let matmul = dmpel::threads::pin_matmul_threads();
     let purge = dmpel::alloc::apply_learner_default();
-    println!("CANDLE_NUM_THREADS={pool} MIMALLOC_PURGE_DELAY={purge}");
+    println!("CANDLE_NUM_THREADS={pool} RAYON_NUM_THREADS={matmul} MIMALLOC_PURGE_DELAY={purge}");
     let dev = Device::Cpu;
     let reps: usize = env("DMPEL_BENCH_REPS", "3").parse()?;
     let batch = 32;

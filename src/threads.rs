@@ -1,4 +1,4 @@
-//! The CPU thread defaults of dmpel's learner.
+//! The CPU thread defaults of dmpel's programs.
 //!
 //! candle runs element-wise ops of 64K elements or more on a barrier pool of its own
 //! (`CANDLE_NUM_THREADS`, falling back to `RAYON_NUM_THREADS`) whose workers spin between
@@ -19,6 +19,27 @@ pub fn apply_learner_default() -> String {
             // Called first thing in main, before any other thread exists.
             std::env::set_var("CANDLE_NUM_THREADS", "1");
             "1".to_string()
+        }
+    }
+}
+
+/// Sets `RAYON_NUM_THREADS` to candle's own default thread count unless the user set it,
+/// so every matrix product gets the same count without looking it up. candle 0.11 asks
+/// for the count on every matrix product, and without the variable it counts the
+/// physical cores by reading and parsing `/proc/cpuinfo` (`num_cpus`) each time: about
+/// 10% of a `cpu`-preset training step went to the kernel formatting that file, and the
+/// policy's acting step (small products) was about 3× slower (README, "Thread pools").
+/// Applied first thing by `dmpel-learn`, `dmpel-data`, the benchmarks and the Python
+/// module; the count (and so every result) is the one candle would use. Returns the
+/// value in effect.
+pub fn pin_matmul_threads() -> String {
+    match std::env::var_os("RAYON_NUM_THREADS") {
+        Some(v) => v.to_string_lossy().into_owned(),
+        None => {
+            let n = candle_core::utils::get_num_threads().to_string();
+            // Called before any other thread of ours exists (and before rayon's pool).
+            std::env::set_var("RAYON_NUM_THREADS", &n);
+            n
         }
     }
 }

@@ -117,6 +117,9 @@ impl Policy {
 
 #[pymodule]
 fn _native(m: &Bound<'_, PyModule>) -> PyResult<()> {
+    // the matrix products' thread count fixed once at import (dmpel::threads): without it
+    // every product of the acting step re-reads /proc/cpuinfo
+    dmpel::threads::pin_matmul_threads();
     m.add_class::<Policy>()?;
     Ok(())
 }

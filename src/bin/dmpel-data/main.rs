@@ -58,6 +58,8 @@ fn dispatch(cli: Cli) -> anyhow::Result<Outcome> {
 }
 
 fn main() -> ExitCode {
+    // the matrix products' thread count fixed once (dmpel::threads)
+    dmpel::threads::pin_matmul_threads();
     let cli = Cli::parse();
     match dispatch(cli) {
         Ok(Outcome::Ok) => ExitCode::SUCCESS,

@@ -56,9 +56,11 @@ fn dispatch(cli: Cli) -> anyhow::Result<PathBuf> {
 }
 
 fn main() -> ExitCode {
-    // a one-thread element-wise pool unless CANDLE_NUM_THREADS says otherwise (dmpel::threads),
+    // a one-thread element-wise pool unless CANDLE_NUM_THREADS says otherwise, the matrix
+    // products' thread count fixed once (dmpel::threads),
     // freed memory kept rather than purged unless MIMALLOC_PURGE_DELAY says otherwise (dmpel::alloc)
     dmpel::threads::apply_learner_default();
+    dmpel::threads::pin_matmul_threads();
     dmpel::alloc::apply_learner_default();
     match dispatch(Cli::parse()) {
         Ok(p) => {
