@@ -608,6 +608,17 @@ fn pruning_removes_exactly_the_under_activated_experts() {
     let res = read(run.join("results.json"));
     assert_eq!(res["experts"][2].as_array().expect("experts").len(), 6);
     assert_eq!(res["experts"][2][0].as_u64().expect("n") as usize, sizes[0]);
+    // task 1's routing table is the pruned router's, in the pruned numbering
+    let s1 = read(run.join("task-01").join("state.json"));
+    let pruned: Vec<usize> = (0..6).map(|g| sizes[g] - 1).collect();
+    for (l, per_module) in s1["routing"].as_array().expect("routing").iter().enumerate() {
+        let lens: Vec<usize> =
+            per_module.as_array().expect("row").iter().map(|r| r.as_array().expect("r").len()).collect();
+        assert_eq!(lens, pruned, "task 1's routing of task {l}");
+    }
+    // and the report reads the run
+    let out = st.root.join("report-prune");
+    ok(&learn(&["report", "--runs", s(&run), "--out", s(&out)]), "report");
 }
 
 #[test]

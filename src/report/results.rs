@@ -188,9 +188,18 @@ fn check(r: &Results) -> Checked<usize> {
                 if row.is_empty() {
                     return bad(at, "no experts");
                 }
-                if let Some(d) = r.experts.as_ref().and_then(|e| e.get(k)).and_then(|e| e.get(j)) {
-                    if row.len() > *d as usize {
-                        return bad(at, format!("{} coefficients but experts[{k}][{j}] = {d}", row.len()));
+                // the library while task k trained: experts[k], or, when task k pruned, one
+                // more than after task k − 1 (the activations are taken before pruning)
+                if let Some(e) = r.experts.as_ref() {
+                    let after = |k: usize| e.get(k).and_then(|e| e.get(j)).map(|&d| d as usize);
+                    let prev = k.checked_sub(1).map_or(Some(0), after);
+                    if let Some(d) = after(k).zip(prev).map(|(d, p)| d.max(p + 1)) {
+                        if row.len() > d {
+                            return bad(
+                                at,
+                                format!("{} coefficients but task {k} trained with {d} experts", row.len()),
+                            );
+                        }
                     }
                 }
                 for (i, &c) in row.iter().enumerate() {

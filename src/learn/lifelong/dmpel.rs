@@ -54,7 +54,8 @@ pub fn collect(
 }
 
 /// Coefficient replay on the router over every finished task's samples (today's expert
-/// numbering) and this task's `new` ones. Returns the buffer's payload bytes.
+/// numbering) and this task's `new` ones. Returns the buffer's payload bytes and the
+/// buffer (for [`routing`]).
 pub fn replay(
     ctx: &Ctx,
     st: &mut Loaded,
@@ -63,7 +64,7 @@ pub fn replay(
     slot: usize,
     seed: u64,
     ts: &mut TaskState,
-) -> anyhow::Result<usize> {
+) -> anyhow::Result<(usize, ReplayBuffer)> {
     let events = prune_events(ctx.run, slot)?;
     let mut buffer = ReplayBuffer::new(SUBMODULES.len(), st.policy.cfg.router_input());
     for k in 0..slot {
@@ -74,7 +75,6 @@ pub fn replay(
     let replay_bytes = buffer.payload_bytes();
     let router = st.router.as_mut().context("router")?;
     ts.replay_loss = coefficient_replay(router, &buffer, sizes, ctx.cfg, seed, &ctx.dev)?;
-    ts.routing = routing(router, &buffer, sizes, slot + 1, ctx.cfg.batch, &ctx.dev)?;
     (ctx.log)(format!(
         "  coefficient replay: {} samples ({} bytes), loss {:.5} -> {:.5}",
         buffer.len(),
@@ -82,7 +82,7 @@ pub fn replay(
         ts.replay_loss.first().copied().unwrap_or(0.0),
         ts.replay_loss.last().copied().unwrap_or(0.0)
     ));
-    Ok(replay_bytes)
+    Ok((replay_bytes, buffer))
 }
 
 /// Coefficient replay: `epochs` passes over the buffer, ½‖R(r) − c_old‖² (summed over
@@ -119,18 +119,24 @@ fn coefficient_replay(
     Ok(losses)
 }
 
-/// How `router` routes each task: its mean clean coefficient per sub-module and expert
-/// on task l's replay samples, `[l][sub-module][expert]` for l in `0..tasks` (zeros for a
-/// task without samples). Called after coefficient replay, so it is the saved router's
-/// routing of every task so far (before this task's pruning, if any).
-fn routing(
-    router: &Router,
-    buffer: &ReplayBuffer,
-    sizes: &[usize],
+/// How the saved router routes each task: its mean clean coefficient per sub-module and
+/// expert on task l's samples of the replay `buffer`, `[l][sub-module][expert]` for l in
+/// `0..tasks` (zeros for a task without samples). Called after coefficient replay and
+/// this task's pruning (`pruned`, which the buffer's numbering is brought to).
+pub fn routing(
+    st: &Loaded,
+    mut buffer: ReplayBuffer,
+    pruned: &[PruneEvent],
     tasks: usize,
     batch: usize,
     dev: &Device,
 ) -> anyhow::Result<Vec<Vec<Vec<f64>>>> {
+    for e in pruned {
+        buffer.remove_experts(e.group, &e.removed)?;
+    }
+    let router = st.router.as_ref().context("router")?;
+    let sizes = st.policy.experts_per_group();
+    let sizes = sizes.as_slice();
     let mut per_task: Vec<Vec<usize>> = vec![Vec::new(); tasks];
     for (i, s) in buffer.samples().iter().enumerate() {
         if let Some(v) = per_task.get_mut(s.task as usize) {

@@ -52,9 +52,9 @@ pub struct TaskState {
     /// checkpoint's router (the chosen epoch, before coefficient replay); L2M: the share of
     /// the windows that retrieve each modulator under the kept keys.
     pub activation: Vec<Vec<f64>>,
-    /// DMPEL: after this task's coefficient replay, the router's mean coefficient per
-    /// sub-module and expert on every task's replay samples so far, `[task][sub-module]
-    /// [expert]`: how the saved router routes each task.
+    /// DMPEL: after this task's coefficient replay and pruning, the router's mean
+    /// coefficient per sub-module and expert on every task's replay samples so far,
+    /// `[task][sub-module][expert]`: how the saved router routes each task.
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub routing: Vec<Vec<Vec<f64>>>,
     /// Experts per sub-module after this task (after pruning).

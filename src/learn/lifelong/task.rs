@@ -157,8 +157,10 @@ pub fn learn_task(
     // 5. DMPEL: coefficient replay, then pruning (every `prune_every` tasks)
     let mut replay_bytes = 0;
     if let Some(new) = new_replay.as_mut() {
-        replay_bytes = dmpel::replay(ctx, &mut st, new, &sizes, slot, seed, &mut ts)?;
+        let buffer;
+        (replay_bytes, buffer) = dmpel::replay(ctx, &mut st, new, &sizes, slot, seed, &mut ts)?;
         dmpel::prune(ctx, &mut st, meta, new, &sizes, slot, &mut ts)?;
+        ts.routing = dmpel::routing(&st, buffer, &ts.pruned, slot + 1, cfg.batch, dev)?;
     }
     ts.experts_per_group = st.policy.experts_per_group();
     ts.total = total_params(&st)?;
