@@ -179,56 +179,24 @@ fn check(r: &Results) -> Checked<usize> {
             count(&format!("experts[{k}]"), row.len(), m)?;
         }
     }
+    let experts_at = |k: usize, j: usize| r.experts.as_ref()?.get(k)?.get(j).map(|&d| d as usize);
     if let Some(activation) = &r.activation {
-        count("activation", activation.len(), finished)?;
-        for (k, per_module) in activation.iter().enumerate() {
-            count(&format!("activation[{k}]"), per_module.len(), m)?;
-            for (j, row) in per_module.iter().enumerate() {
-                let at = format!("activation[{k}][{j}]");
-                if row.is_empty() {
-                    return bad(at, "no experts");
-                }
-                // the library while task k trained: experts[k], or, when task k pruned, one
-                // more than after task k − 1 (the activations are taken before pruning)
-                if let Some(e) = r.experts.as_ref() {
-                    let after = |k: usize| e.get(k).and_then(|e| e.get(j)).map(|&d| d as usize);
-                    let prev = k.checked_sub(1).map_or(Some(0), after);
-                    if let Some(d) = after(k).zip(prev).map(|(d, p)| d.max(p + 1)) {
-                        if row.len() > d {
-                            return bad(
-                                at,
-                                format!("{} coefficients but task {k} trained with {d} experts", row.len()),
-                            );
-                        }
-                    }
-                }
-                for (i, &c) in row.iter().enumerate() {
-                    coefficient(format!("{at}[{i}]"), c)?;
-                }
-            }
-        }
+        // the library while task k trained: experts[k], or, when task k pruned, one more
+        // than after task k − 1 (the activations are taken before pruning)
+        let trained = |k: usize, j: usize| {
+            let prev = k.checked_sub(1).map_or(Some(0), |p| experts_at(p, j));
+            let d = experts_at(k, j)?.max(prev? + 1);
+            Some((d, format!("task {k} trained with {d} experts")))
+        };
+        coefficient_table("activation", activation, finished, m, trained)?;
     }
     if let Some(routing) = &r.routing {
         // the router after the last finished task, on each finished task's samples
-        count("routing", routing.len(), finished)?;
-        let last = finished.checked_sub(1).and_then(|k| r.experts.as_ref().and_then(|e| e.get(k)));
-        for (l, per_module) in routing.iter().enumerate() {
-            count(&format!("routing[{l}]"), per_module.len(), m)?;
-            for (j, row) in per_module.iter().enumerate() {
-                let at = format!("routing[{l}][{j}]");
-                if row.is_empty() {
-                    return bad(at, "no experts");
-                }
-                if let Some(d) = last.and_then(|e| e.get(j)) {
-                    if row.len() > *d as usize {
-                        return bad(at, format!("{} coefficients but the last task has {d} experts", row.len()));
-                    }
-                }
-                for (i, &c) in row.iter().enumerate() {
-                    coefficient(format!("{at}[{i}]"), c)?;
-                }
-            }
-        }
+        let last = |_: usize, j: usize| {
+            let d = experts_at(finished.checked_sub(1)?, j)?;
+            Some((d, format!("the last task has {d} experts")))
+        };
+        coefficient_table("routing", routing, finished, m, last)?;
     }
     if let Some(t) = &r.trajectory {
         // A multitask run may record any task's episode; a lifelong run a finished task's.
@@ -360,6 +328,37 @@ fn rate(field: String, v: f64) -> Checked<()> {
     } else {
         bad(field, format!("{v} is not a success rate in [0, 1]"))
     }
+}
+
+/// A `[task][sub-module][expert]` table of coefficients (`activation`, `routing`): one row
+/// per finished task, one entry per sub-module, each non-empty, no longer than `limit(k,
+/// j)` says (its bound and how to name it), and every value a coefficient.
+fn coefficient_table(
+    field: &str,
+    table: &[Vec<Vec<f64>>],
+    finished: usize,
+    m: usize,
+    limit: impl Fn(usize, usize) -> Option<(usize, String)>,
+) -> Checked<()> {
+    count(field, table.len(), finished)?;
+    for (k, per_module) in table.iter().enumerate() {
+        count(&format!("{field}[{k}]"), per_module.len(), m)?;
+        for (j, row) in per_module.iter().enumerate() {
+            let at = format!("{field}[{k}][{j}]");
+            if row.is_empty() {
+                return bad(at, "no experts");
+            }
+            if let Some((d, what)) = limit(k, j) {
+                if row.len() > d {
+                    return bad(at, format!("{} coefficients but {what}", row.len()));
+                }
+            }
+            for (i, &c) in row.iter().enumerate() {
+                coefficient(format!("{at}[{i}]"), c)?;
+            }
+        }
+    }
+    Ok(())
 }
 
 fn coefficient(field: String, v: f64) -> Checked<()> {

@@ -135,8 +135,7 @@ pub fn routing(
         buffer.remove_experts(e.group, &e.removed)?;
     }
     let router = st.router.as_ref().context("router")?;
-    let sizes = st.policy.experts_per_group();
-    let sizes = sizes.as_slice();
+    let sizes = &st.policy.experts_per_group();
     let mut per_task: Vec<Vec<usize>> = vec![Vec::new(); tasks];
     for (i, s) in buffer.samples().iter().enumerate() {
         if let Some(v) = per_task.get_mut(s.task as usize) {
