@@ -6,16 +6,18 @@
 //! Layer norm, softmax and GELU are fused on the CPU for f32 and f64 (one op forward, one
 //! forward-only op backward, plain loops over contiguous rows, in parallel and
 //! bit-identical on any thread count): `layer_norm.rs`, `softmax.rs`, `gelu.rs`, their
-//! shared plumbing in `kernel.rs`. Other devices and dtypes take the composed forms here,
+//! shared plumbing in `kernel.rs`. Block-causal attention is fused the same way
+//! (`attention.rs`, its products through `gemm`), bit-identical to its composed form. Other devices and dtypes take the composed forms here,
 //! built from tensor ops that have a backward pass; the fused ops' tests check them
 //! against these.
 
+mod attention;
 mod gelu;
 mod kernel;
 mod layer_norm;
 mod softmax;
 
-use candle_core::{Result, Tensor, D};
+use candle_core::{DType, Device, Result, Tensor, D};
 
 /// Layer norm over the last dimension: (x − mean) / sqrt(var + eps) · gamma + beta, with
 /// the biased variance (PyTorch's). x (..., C), gamma (C), beta (C).
@@ -51,6 +53,55 @@ fn softmax_composed(x: &Tensor) -> Result<Tensor> {
     let max = x.max_keepdim(D::Minus1)?.detach(); // (..., 1)
     let e = x.broadcast_sub(&max)?.exp()?;
     e.broadcast_div(&e.sum_keepdim(D::Minus1)?)
+}
+
+/// Block-causal multi-head attention over (B, L, dim) queries, keys and values whose L
+/// tokens are steps of `tokens_per_step`: each of `heads` heads gives
+/// softmax(q·kᵀ/√hd + mask)·v, where a token sees every token of its own step and of
+/// earlier steps; the heads are merged back into (B, L, dim). Fused on the CPU
+/// (`attention.rs`, bit-identical to the composed form); q, k, v must have the same
+/// shape, dim a multiple of `heads`, L of `tokens_per_step`.
+pub fn block_causal_attention(
+    q: &Tensor,
+    k: &Tensor,
+    v: &Tensor,
+    heads: usize,
+    tokens_per_step: usize,
+) -> Result<Tensor> {
+    if !attention::fits(q, k, v, heads, tokens_per_step) {
+        candle_core::bail!(
+            "attention: q {:?}, k {:?}, v {:?} must be one (B, L, dim) shape with dim divisible by {heads} heads and L by {tokens_per_step} tokens per step",
+            q.dims(),
+            k.dims(),
+            v.dims()
+        );
+    }
+    if kernel::supported(&[q, k, v]) {
+        attention::block_causal_attention(q, k, v, heads, tokens_per_step)
+    } else {
+        attention_composed(q, k, v, heads, tokens_per_step)
+    }
+}
+
+/// [`block_causal_attention`] from tensor ops: heads split into (B, H, L, hd) copies, a
+/// (B, H, L, L) score tensor, the additive mask, [`softmax_last_dim`], heads merged.
+fn attention_composed(q: &Tensor, k: &Tensor, v: &Tensor, heads: usize, tokens_per_step: usize) -> Result<Tensor> {
+    let (b, l, dim) = q.dims3()?;
+    let hd = dim / heads;
+    let split = |t: &Tensor| t.reshape((b, l, heads, hd))?.transpose(1, 2)?.contiguous(); // (B, H, L, hd)
+    let (q, k, v) = (split(q)?, split(k)?, split(v)?);
+    let scores = (q.matmul(&k.t()?.contiguous()?)? / (hd as f64).sqrt())?; // (B, H, L, L)
+    let mask = block_causal_mask(l, tokens_per_step, q.dtype(), q.device())?; // (L, L)
+    let att = softmax_last_dim(&scores.broadcast_add(&mask)?)?;
+    att.matmul(&v)?.transpose(1, 2)?.contiguous()?.reshape((b, l, dim)) // (B, L, dim)
+}
+
+/// (L, L) additive mask: 0 where token j's step ≤ token i's step, −inf elsewhere.
+pub fn block_causal_mask(l: usize, tokens_per_step: usize, dtype: DType, device: &Device) -> Result<Tensor> {
+    let m: Vec<f64> = (0..l * l)
+        .map(|ij| if (ij % l) / tokens_per_step <= (ij / l) / tokens_per_step { 0.0 } else { f64::NEG_INFINITY })
+        .collect();
+    Tensor::from_vec(m, (l, l), device)?.to_dtype(dtype)
 }
 
 /// log Σ exp(x) over `dim`, kept as a size-1 dimension; stable (detached max subtracted).

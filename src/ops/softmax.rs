@@ -32,7 +32,7 @@ impl Softmax {
 }
 
 /// One row: y = exp(x − max x) / Σ exp(x − max x).
-fn row<T: Real>(x: &[T], y: &mut [T]) {
+pub(super) fn row<T: Real>(x: &[T], y: &mut [T]) {
     let max = x.iter().fold(T::from_f64(f64::NEG_INFINITY), |m, &v| if v > m { v } else { m });
     for (o, &v) in y.iter_mut().zip(x) {
         *o = (v - max).exp();

@@ -1,7 +1,9 @@
 """PyTorch twins of the Rust benchmarks (issue 18), measured in the same run.
 
-Runs `cargo bench --bench clip` and `cargo bench --bench learn`, then the same work in
-PyTorch on the same machine, and prints each pair and its ratio:
+Runs `cargo bench --bench clip` and then its PyTorch twins, then for each preset
+`cargo bench --bench learn` and then its twin (each pair back to back, so a machine whose
+speed drifts over minutes moves both sides of a ratio together), and prints each pair and
+its ratio:
 
 * sgemm 1024x1024x1024, f32 (GFLOP/s, best of many short runs);
 * CLIP ViT-B/16 image tower at 128x128 (8x8 patches + the class token), batch 32,
@@ -282,18 +284,15 @@ def main() -> None:
     threads = os.cpu_count() or 1
     torch.set_num_threads(threads)
 
+    # Each Rust measurement is followed at once by its PyTorch twin (sgemm and the tower,
+    # then each preset's step), so a machine whose speed drifts over minutes moves both
+    # sides of a ratio together.
     rust = {}
+    env = dict(os.environ, DMPEL_BENCH_BATCH=str(args.batch), DMPEL_BENCH_REPS=str(args.reps))
     if not args.no_rust:
-        env = dict(os.environ, DMPEL_BENCH_BATCH=str(args.batch), DMPEL_BENCH_REPS=str(args.reps),
-                   DMPEL_BENCH_PRESETS=",".join(presets))
         clip = cargo_bench("clip", env)
         rust["sgemm"] = number(r"sgemm \S+\s.*?([\d.]+) GFLOP/s", clip, "sgemm")
         rust["tower"] = number(r"image tower\s+([\d.]+) images/s", clip, "the image tower's images/s")
-        learn = cargo_bench("learn", env)
-        for p in presets:
-            rust[p] = number(rf"(?m)^{p}\s+\d+\s+([\d.]+)", learn, f"the {p} preset's step_ms")
-            rust[p + ".trainable"] = int(number(rf"(?m)^{p}\s.*\s(\d+)\s*$", learn, f"the {p} preset's trainable count"))
-
     n = 1024
     a, b = torch.randn(n, n), torch.randn(n, n)
     sgemm = 2.0 * n**3 / best(max(args.reps, 20) * 2, lambda: a @ b) / 1e9
@@ -301,7 +300,13 @@ def main() -> None:
     x = torch.randn(args.batch, 3, 128, 128)
     with torch.inference_mode():
         tower = args.batch / best(args.reps, lambda: vision(x))
-    steps = {p: learner_step_ms(p, max(args.reps, 3), args.batch) for p in presets}
+    steps = {}
+    for p in presets:
+        if not args.no_rust:
+            learn = cargo_bench("learn", dict(env, DMPEL_BENCH_PRESETS=p))
+            rust[p] = number(rf"(?m)^{p}\s+\d+\s+([\d.]+)", learn, f"the {p} preset's step_ms")
+            rust[p + ".trainable"] = int(number(rf"(?m)^{p}\s.*\s(\d+)\s*$", learn, f"the {p} preset's trainable count"))
+        steps[p] = learner_step_ms(p, max(args.reps, 3), args.batch)
 
     print(f"PyTorch {torch.__version__} vs dmpel (candle), cpu, {threads} threads, batch {args.batch}, best of {args.reps}")
     print(f"{'what':34} {'dmpel':>10} {'PyTorch':>10} {'ratio':>7}  (ratio: dmpel speed / PyTorch speed)")
