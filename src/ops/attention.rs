@@ -162,9 +162,9 @@ impl<T: Real> Head<T> {
     /// The probabilities (L × L) into `p`: q_h·k_hᵀ, scaled as candle's `affine` (v·s + 0),
     /// the mask added (0 where key j's step ≤ query i's step, −∞ elsewhere), the fused
     /// softmax's row function.
-    fn probabilities(&self, l: usize, hd: usize, n: usize, p: &mut [T]) {
-        let mut s = vec![T::zero(); l * l];
-        product(l, l, hd, &mut s, l, &self.q, hd, 1, &self.kt, l, 1);
+    /// `s` is the task's (L × L) scratch for the scores.
+    fn probabilities(&self, l: usize, hd: usize, n: usize, s: &mut [T], p: &mut [T]) {
+        product(l, l, hd, s, l, &self.q, hd, 1, &self.kt, l, 1);
         let scale = T::from_f64(1.0 / (hd as f64).sqrt());
         let neg_inf = T::from_f64(f64::NEG_INFINITY);
         for (i, (srow, prow)) in s.chunks_exact_mut(l).zip(p.chunks_exact_mut(l)).enumerate() {
@@ -205,11 +205,11 @@ impl Attention {
         let hd = dim / heads;
         let mut out = vec![T::zero(); x.b * l * dim];
         out.par_chunks_mut((l * dim).max(1)).enumerate().for_each(|(b, ob)| {
-            let mut p = vec![T::zero(); l * l];
+            let (mut s, mut p) = (vec![T::zero(); l * l], vec![T::zero(); l * l]);
             let mut o = vec![T::zero(); l * hd];
             for h in 0..heads {
                 let head = Head::new(&x, b, h, hd);
-                head.probabilities(l, hd, n, &mut p);
+                head.probabilities(l, hd, n, &mut s, &mut p);
                 product(l, hd, l, &mut o, hd, &p, l, 1, &head.v, hd, 1);
                 scatter(&o, ob, h, hd, dim);
             }
@@ -289,13 +289,13 @@ impl AttentionBwd {
         out.par_chunks_mut((3 * l * dim).max(1)).enumerate().for_each(|(b, ob)| {
             let (dq, rest) = ob.split_at_mut(l * dim);
             let (dk, dv) = rest.split_at_mut(l * dim);
-            let mut p = vec![T::zero(); l * l];
+            let (mut s, mut p) = (vec![T::zero(); l * l], vec![T::zero(); l * l]);
             let mut dp = vec![T::zero(); l * l];
             let mut o = vec![T::zero(); l * hd];
             let mut dkt = vec![T::zero(); hd * l];
             for h in 0..heads {
                 let head = Head::new(&x, b, h, hd);
-                head.probabilities(l, hd, n, &mut p);
+                head.probabilities(l, hd, n, &mut s, &mut p);
                 // the output's gradient in the head's layout
                 let base = b * l * dim + h * hd;
                 let g: Vec<T> = (0..l).flat_map(|i| go[base + i * dim..base + i * dim + hd].iter().copied()).collect();
@@ -306,9 +306,9 @@ impl AttentionBwd {
                 // dS = P ⊙ (dP − Σ dP·P) (the fused softmax's backward), through the mask's
                 // add (0 + g) and the scale's affine (g·s + 0)
                 for (prow, grow) in p.chunks_exact(l).zip(dp.chunks_exact_mut(l)) {
-                    let s = dot(grow, prow);
+                    let r = dot(grow, prow);
                     for (g, &y) in grow.iter_mut().zip(prow) {
-                        *g = (T::zero() + y * (*g - s)) * scale + T::zero();
+                        *g = (T::zero() + y * (*g - r)) * scale + T::zero();
                     }
                 }
                 // dq = dS·(k_hᵀ)ᵀ, d(k_hᵀ) = q_hᵀ·dS, transposed back into dk
