@@ -166,6 +166,12 @@ fn lora_mixture_gradient() {
     let w2 = randn(&mut rng, &[2, 4]);
     let vars = [("x", &x2), ("A_new", &e.a), ("B_new", &e.b), ("c", &c)];
     check_grad("lora (B, d_in)", &vars, &|| weighted_sum(&l.forward(&x2, &c)?, &w2));
+    // Rank 16 = alpha: the scale is 1 and the forward adds the delta unscaled.
+    let l = lora_with_experts(&mut rng, 3, 4, 16, 2);
+    let e = l.library.newest().unwrap().clone();
+    let c = var(&mut rng, &[2, 2]);
+    let vars = [("x", &x3), ("A_new", &e.a), ("B_new", &e.b), ("c", &c)];
+    check_grad("lora rank 16 (scale 1)", &vars, &|| weighted_sum(&l.forward(&x3, &c)?, &w3));
 }
 
 /// x·Wᵀ + b with candle's own ops, (…, d_in) → (…, d_out).
@@ -297,11 +303,18 @@ fn frozen_linear_timing() {
     println!("({m}x{d_in}) x ({d_out}x{d_in})^T + b, f32, ms/iter: forward plain {pf:.2} frozen_linear {ff:.2}; forward+backward plain {pb:.2} frozen_linear {fb:.2}");
 }
 
-/// The forward is the formula of METHOD.md §3, computed here sample by sample.
+/// The forward is the formula of METHOD.md §3, computed here sample by sample, at a
+/// scale alpha/r of 8 and of 1 (which the forward adds without a multiply).
 #[test]
 fn lora_forward_matches_formula() {
+    for rank in [2, 16] {
+        lora_forward_matches_formula_at(rank);
+    }
+}
+
+fn lora_forward_matches_formula_at(rank: usize) {
     let mut rng = SplitMix64::new(6);
-    let l = lora_with_experts(&mut rng, 3, 4, 2, 2);
+    let l = lora_with_experts(&mut rng, 3, 4, rank, 2);
     let c = randn(&mut rng, &[2, 2]);
     let x = randn(&mut rng, &[2, 3]);
     let y = l.forward(&x, &c).unwrap();
@@ -332,10 +345,10 @@ fn lora_forward_matches_formula() {
             [acc.0, acc.1, acc.2][k].clone()
         };
         let xs = x.get(s).unwrap().unsqueeze(0).unwrap(); // (1, d_in)
-        let delta = (xs.matmul(&mix(0)).unwrap().matmul(&mix(1)).unwrap() * (16.0 / 2.0)).unwrap();
+        let delta = (xs.matmul(&mix(0)).unwrap().matmul(&mix(1)).unwrap() * (16.0 / rank as f64)).unwrap();
         let want = (base.get(s).unwrap() + delta.squeeze(0).unwrap() + mix(2)).unwrap();
         let d = (want - y.get(s).unwrap()).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f64>().unwrap();
-        assert!(d < 1e-12, "sample {s}: differs from the formula by {d}");
+        assert!(d < 1e-12, "rank {rank}, sample {s}: differs from the formula by {d}");
     }
 }
 

@@ -325,7 +325,10 @@ impl LoraLinear {
             let a_mix = c.matmul(&a_all)?.reshape((b, d_in, r))?; // (B, d_in, r)
             let b_mix = c.matmul(&b_all)?.reshape((b, r, cfg.d_out))?; // (B, r, d_out)
             let delta = x3.matmul(&a_mix)?.matmul(&b_mix)?; // (B, T, d_out)
-            y = (y + (delta * (cfg.alpha / r as f64))?)?;
+            let scale = cfg.alpha / r as f64;
+            // At alpha = r (the paper's rank 16) the scale is 1: multiplying by it changes
+            // no value, so the (B, T, d_out) pass and its node in the backward are skipped.
+            y = if scale == 1.0 { (y + delta)? } else { (y + (delta * scale)?)? };
             if cfg.bias_experts {
                 let biases = experts
                     .iter()
