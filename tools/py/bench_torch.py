@@ -270,60 +270,81 @@ def number(pattern: str, text: str, what: str) -> float:
     return float(m.group(1))
 
 
-def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--batch", type=int, default=int(os.environ.get("DMPEL_BENCH_BATCH", 32)))
-    ap.add_argument("--reps", type=int, default=int(os.environ.get("DMPEL_BENCH_REPS", 5)))
-    ap.add_argument("--presets", default=os.environ.get("DMPEL_BENCH_PRESETS", "cpu,paper"))
-    ap.add_argument("--no-rust", action="store_true", help="only the PyTorch side (no ratios)")
-    args = ap.parse_args()
-    presets = [p for p in args.presets.split(",") if p]
-    for p in presets:
-        if p not in PRESETS:
-            sys.exit(f"error: unknown preset `{p}` (cpu, paper)")
-    threads = os.cpu_count() or 1
-    torch.set_num_threads(threads)
-
-    # Each Rust measurement is followed at once by its PyTorch twin (sgemm and the tower,
-    # then each preset's step), so a machine whose speed drifts over minutes moves both
-    # sides of a ratio together.
-    rust = {}
-    env = dict(os.environ, DMPEL_BENCH_BATCH=str(args.batch), DMPEL_BENCH_REPS=str(args.reps))
+def measure(args, presets: list[str], env: dict) -> tuple[dict, dict, dict]:
+    """One round: each Rust measurement followed at once by its PyTorch twin (sgemm and
+    the tower, then each preset's step), so a machine whose speed drifts over minutes
+    moves both sides of a ratio together. Returns (dmpel's, PyTorch's, trainable counts)."""
+    rust, torch_side, trainable = {}, {}, {}
     if not args.no_rust:
         clip = cargo_bench("clip", env)
         rust["sgemm"] = number(r"sgemm \S+\s.*?([\d.]+) GFLOP/s", clip, "sgemm")
         rust["tower"] = number(r"image tower\s+([\d.]+) images/s", clip, "the image tower's images/s")
     n = 1024
     a, b = torch.randn(n, n), torch.randn(n, n)
-    sgemm = 2.0 * n**3 / best(max(args.reps, 20) * 2, lambda: a @ b) / 1e9
+    torch_side["sgemm"] = 2.0 * n**3 / best(max(args.reps, 20) * 2, lambda: a @ b) / 1e9
     vision = ClipVision().eval()
     x = torch.randn(args.batch, 3, 128, 128)
     with torch.inference_mode():
-        tower = args.batch / best(args.reps, lambda: vision(x))
-    steps = {}
+        torch_side["tower"] = args.batch / best(args.reps, lambda: vision(x))
     for p in presets:
         if not args.no_rust:
             learn = cargo_bench("learn", dict(env, DMPEL_BENCH_PRESETS=p))
             rust[p] = number(rf"(?m)^{p}\s+\d+\s+([\d.]+)", learn, f"the {p} preset's step_ms")
-            rust[p + ".trainable"] = int(number(rf"(?m)^{p}\s.*\s(\d+)\s*$", learn, f"the {p} preset's trainable count"))
-        steps[p] = learner_step_ms(p, max(args.reps, 3), args.batch)
+            trainable["rust." + p] = int(number(rf"(?m)^{p}\s.*\s(\d+)\s*$", learn, f"the {p} preset's trainable count"))
+        torch_side[p], trainable[p] = learner_step_ms(p, max(args.reps, 3), args.batch)
+    return rust, torch_side, trainable
 
-    print(f"PyTorch {torch.__version__} vs dmpel (candle), cpu, {threads} threads, batch {args.batch}, best of {args.reps}")
-    print(f"{'what':34} {'dmpel':>10} {'PyTorch':>10} {'ratio':>7}  (ratio: dmpel speed / PyTorch speed)")
 
-    def row(what, ours, theirs, unit, higher_is_better=True):
-        ratio = "" if ours is None else f"{(ours / theirs if higher_is_better else theirs / ours):7.2f}"
-        o = "" if ours is None else f"{ours:10.1f}"
-        print(f"{what + ' (' + unit + ')':34} {o:>10} {theirs:10.1f} {ratio:>7}")
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--batch", type=int, default=int(os.environ.get("DMPEL_BENCH_BATCH", 32)))
+    ap.add_argument("--reps", type=int, default=int(os.environ.get("DMPEL_BENCH_REPS", 5)))
+    ap.add_argument("--presets", default=os.environ.get("DMPEL_BENCH_PRESETS", "cpu,paper"))
+    ap.add_argument("--rounds", type=int, default=1,
+                    help="repeat every pair this many times; each round's ratio and their median are printed")
+    ap.add_argument("--no-rust", action="store_true", help="only the PyTorch side (no ratios)")
+    args = ap.parse_args()
+    presets = [p for p in args.presets.split(",") if p]
+    for p in presets:
+        if p not in PRESETS:
+            sys.exit(f"error: unknown preset `{p}` (cpu, paper)")
+    if args.rounds < 1:
+        sys.exit(f"error: --rounds must be at least 1, got {args.rounds}")
+    threads = os.cpu_count() or 1
+    torch.set_num_threads(threads)
 
-    row("sgemm 1024^3", rust.get("sgemm"), sgemm, "GFLOP/s")
-    row("ViT-B/16 128x128 tower", rust.get("tower"), tower, "images/s")
-    for p, (ms, trainable) in steps.items():
-        row(f"learner step, {p} preset", rust.get(p), ms, "ms", higher_is_better=False)
-        ours = rust.get(p + ".trainable")
-        same = "" if ours is None else (", the same as dmpel's" if ours == trainable else f", dmpel's {ours:,}: THE TWIN DIFFERS")
-        print(f"  ({p}: {trainable:,} trainable parameters in the PyTorch twin{same})")
-    print(f"  (ViT-B/16 at 128x128: {vision_flops() / 1e9:.1f} GFLOP/image; PyTorch tower {tower * vision_flops() / 1e9:.1f} GFLOP/s)")
+    env = dict(os.environ, DMPEL_BENCH_BATCH=str(args.batch), DMPEL_BENCH_REPS=str(args.reps))
+    rounds = [measure(args, presets, env) for _ in range(args.rounds)]
+    trainable = rounds[-1][2]
+
+    print(f"PyTorch {torch.__version__} vs dmpel (candle), cpu, {threads} threads, batch {args.batch}, "
+          f"best of {args.reps}, {args.rounds} round(s)")
+    median = "  median" if args.rounds > 1 else ""
+    w = 10 if args.rounds == 1 else 9 * args.rounds  # room for "1234.5 / " per round
+    wr = 7 if args.rounds == 1 else 7 * args.rounds
+    print(f"{'what':34} {'dmpel':>{w}} {'PyTorch':>{w}} {'ratio':>{wr}}{median}  (ratio: dmpel speed / PyTorch speed)")
+
+    def row(what, key, unit, higher_is_better=True):
+        ours = [r[0].get(key) for r in rounds]
+        theirs = [r[1][key] for r in rounds]
+        cell = lambda vs: " / ".join(f"{v:.1f}" for v in vs)
+        if ours[0] is None:
+            print(f"{what + ' (' + unit + ')':34} {'':>{w}} {cell(theirs):>{w}}")
+            return
+        ratios = [(o / t if higher_is_better else t / o) for o, t in zip(ours, theirs)]
+        mid = f"  {sorted(ratios)[len(ratios) // 2]:6.2f}" if len(ratios) > 1 else ""
+        print(f"{what + ' (' + unit + ')':34} {cell(ours):>{w}} {cell(theirs):>{w}} "
+              f"{' / '.join(f'{r:.2f}' for r in ratios):>{wr}}{mid}")
+
+    row("sgemm 1024^3", "sgemm", "GFLOP/s")
+    row("ViT-B/16 128x128 tower", "tower", "images/s")
+    for p in presets:
+        row(f"learner step, {p} preset", p, "ms", higher_is_better=False)
+        ours = trainable.get("rust." + p)
+        same = "" if ours is None else (", the same as dmpel's" if ours == trainable[p] else f", dmpel's {ours:,}: THE TWIN DIFFERS")
+        print(f"  ({p}: {trainable[p]:,} trainable parameters in the PyTorch twin{same})")
+    tower = rounds[-1][1]["tower"]
+    print(f"  (ViT-B/16 at 128x128: {vision_flops() / 1e9:.1f} GFLOP/image; PyTorch tower {tower * vision_flops() / 1e9:.1f} GFLOP/s, last round)")
 
 
 if __name__ == "__main__":
