@@ -27,6 +27,7 @@ import argparse
 import math
 import os
 import re
+import statistics
 import subprocess
 import sys
 import time
@@ -332,7 +333,7 @@ def main() -> None:
             print(f"{what + ' (' + unit + ')':34} {'':>{w}} {cell(theirs):>{w}}")
             return
         ratios = [(o / t if higher_is_better else t / o) for o, t in zip(ours, theirs)]
-        mid = f"  {sorted(ratios)[len(ratios) // 2]:6.2f}" if len(ratios) > 1 else ""
+        mid = f"  {statistics.median(ratios):6.2f}" if len(ratios) > 1 else ""
         print(f"{what + ' (' + unit + ')':34} {cell(ours):>{w}} {cell(theirs):>{w}} "
               f"{' / '.join(f'{r:.2f}' for r in ratios):>{wr}}{mid}")
 
