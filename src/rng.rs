@@ -3,6 +3,21 @@
 //! a new dependency. A foundation: the learner and `embed` both use it; errors are candle's.
 
 use candle_core::{DType, Device, Result, Shape, Tensor};
+use rayon::prelude::*;
+
+/// SplitMix64's state increment (the golden ratio in 64 bits).
+const GOLDEN: u64 = 0x9E37_79B9_7F4A_7C15;
+
+/// Mask elements per parallel task: a task's draws depend on its first element's index
+/// only, so the split cannot change a value.
+const MASK_GRAIN: usize = 32 * 1024;
+
+/// SplitMix64's output function: the value drawn when the state has become `z`.
+fn mix(mut z: u64) -> u64 {
+    z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+    z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+    z ^ (z >> 31)
+}
 
 /// SplitMix64 (Steele, Lea, Flood 2014): 64-bit state, one multiply-xorshift per draw.
 #[derive(Clone, Debug)]
@@ -16,11 +31,8 @@ impl SplitMix64 {
     }
 
     pub fn next_u64(&mut self) -> u64 {
-        self.state = self.state.wrapping_add(0x9E37_79B9_7F4A_7C15);
-        let mut z = self.state;
-        z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-        z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-        z ^ (z >> 31)
+        self.state = self.state.wrapping_add(GOLDEN);
+        mix(self.state)
     }
 
     /// Uniform in [0, 1) with 53 random bits.
@@ -67,9 +79,32 @@ impl SplitMix64 {
         if p <= 0.0 {
             return Ok(x.clone());
         }
-        let keep: Vec<f32> = (0..x.elem_count()).map(|_| if self.uniform() < p { 0.0 } else { kept }).collect();
+        let keep = self.mask(x.elem_count(), p, kept);
         let mask = Tensor::from_vec(keep, x.shape(), x.device())?.to_dtype(x.dtype())?;
         x * mask
+    }
+
+    /// `n` mask values, element i `0.0` where the generator's i-th next [`SplitMix64::uniform`]
+    /// is below `p` and `kept` otherwise, leaving the generator where those `n` draws
+    /// would. SplitMix64 is counter-based (the i-th draw mixes `state + (i + 1)·GOLDEN`),
+    /// so the mask is drawn in parallel tasks with the sequential loop's values bit for bit.
+    fn mask(&mut self, n: usize, p: f64, kept: f32) -> Vec<f32> {
+        // uniform() < p  ⇔  (z >> 11) < p·2⁵³ (scaling by a power of two is exact), and for
+        // an integer m, m < t ⇔ m < ⌈t⌉.
+        let threshold = (p * (1u64 << 53) as f64).ceil() as u64;
+        let start = self.state;
+        let mut keep = vec![0f32; n];
+        keep.par_chunks_mut(MASK_GRAIN).enumerate().for_each(|(c, chunk)| {
+            let mut state = start.wrapping_add(((c * MASK_GRAIN) as u64).wrapping_mul(GOLDEN));
+            for v in chunk {
+                state = state.wrapping_add(GOLDEN);
+                if mix(state) >> 11 >= threshold {
+                    *v = kept;
+                }
+            }
+        });
+        self.state = start.wrapping_add((n as u64).wrapping_mul(GOLDEN));
+        keep
     }
 
     /// A tensor of standard normal values.
@@ -104,5 +139,25 @@ mod tests {
         let mut r = SplitMix64::new(7);
         let bits: Vec<u32> = (0..4).map(|_| r.normal_f32().to_bits()).collect();
         assert_eq!(bits, [0x3fae_b812, 0xbecb_0530, 0x3b93_6818, 0xbf14_a310]);
+    }
+
+    /// The parallel mask gives the sequential draws' values and leaves the generator
+    /// where they would, for sizes below, at and across the task size, and for rates at
+    /// the edges (a threshold that is a whole number of 2⁻⁵³ steps included).
+    #[test]
+    fn parallel_mask_matches_sequential_draws() {
+        for &n in &[0usize, 1, 7, MASK_GRAIN - 1, MASK_GRAIN, MASK_GRAIN + 1, 3 * MASK_GRAIN + 17] {
+            for &p in &[0.1, 0.5, 0.25, 1e-9, 0.999] {
+                let (mut fast, mut slow) = (SplitMix64::new(11 + n as u64), SplitMix64::new(11 + n as u64));
+                let got = fast.mask(n, p, 2.5);
+                let want: Vec<f32> = (0..n).map(|_| if slow.uniform() < p { 0.0 } else { 2.5 }).collect();
+                assert_eq!(got, want, "n {n}, p {p}");
+                assert_eq!(fast.next_u64(), slow.next_u64(), "state after n {n}, p {p}");
+            }
+        }
+        // Some values of each kind, so the comparison above is not between two empty masks.
+        let m = SplitMix64::new(3).mask(10_000, 0.1, 1.0);
+        let dropped = m.iter().filter(|&&v| v == 0.0).count();
+        assert!((800..1200).contains(&dropped), "{dropped} of 10,000 dropped at p 0.1");
     }
 }
