@@ -13,7 +13,7 @@
 
 mod attention;
 mod gelu;
-mod kernel;
+pub(crate) mod kernel;
 mod layer_norm;
 mod softmax;
 

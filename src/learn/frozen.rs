@@ -93,40 +93,41 @@ impl Lin {
 /// The op: arg1 x (M, d_in), arg2 w (d_out, d_in), optional arg3 b (d_out).
 struct FrozenLinear;
 
-impl FrozenLinear {
-    fn fwd(
-        &self,
-        x: &CpuStorage,
-        lx: &Layout,
-        w: &CpuStorage,
-        lw: &Layout,
-        b: Option<(&CpuStorage, &Layout)>,
-    ) -> candle_core::Result<(CpuStorage, Shape)> {
-        let (m, k) = match lx.dims() {
-            [m, k] => (*m, *k),
-            d => candle_core::bail!("frozen_linear: x must be 2-D here, got {d:?}"),
-        };
-        let (n, kw) = match lw.dims() {
-            [n, kw] => (*n, *kw),
-            d => candle_core::bail!("frozen_linear: weight must be 2-D, got {d:?}"),
-        };
-        if k != kw {
-            candle_core::bail!("frozen_linear: x has {k} features, weight has {kw}");
-        }
-        // Wᵀ (d_in, d_out) as a transposed view of W's layout: candle's CPU gemm reads it
-        // in place.
-        let lwt = lw.transpose(0, 1)?;
-        let mut y = x.matmul(w, (1, m, n, k), lx, &lwt)?; // contiguous (M, d_out)
-        if let Some((bs, lb)) = b {
-            // + b broadcast over rows, with candle's CPU binary kernel.
-            y = y.binary_impl::<Add>(bs, &Layout::contiguous((m, n)), &lb.broadcast_as((m, n))?)?;
-        }
-        Ok((y, Shape::from((m, n))))
+/// The forward on CPU storages: x (M, d_in) · Wᵀ through candle's CPU matmul (W read
+/// transposed through its layout, no copy), then b broadcast over the rows with candle's
+/// CPU binary kernel. Also the base product of the fused LoRA layer (`super::mixture`).
+pub(crate) fn cpu_forward(
+    x: &CpuStorage,
+    lx: &Layout,
+    w: &CpuStorage,
+    lw: &Layout,
+    b: Option<(&CpuStorage, &Layout)>,
+) -> candle_core::Result<(CpuStorage, Shape)> {
+    let (m, k) = match lx.dims() {
+        [m, k] => (*m, *k),
+        d => candle_core::bail!("frozen_linear: x must be 2-D here, got {d:?}"),
+    };
+    let (n, kw) = match lw.dims() {
+        [n, kw] => (*n, *kw),
+        d => candle_core::bail!("frozen_linear: weight must be 2-D, got {d:?}"),
+    };
+    if k != kw {
+        candle_core::bail!("frozen_linear: x has {k} features, weight has {kw}");
     }
+    // Wᵀ (d_in, d_out) as a transposed view of W's layout: candle's CPU gemm reads it
+    // in place.
+    let lwt = lw.transpose(0, 1)?;
+    let mut y = x.matmul(w, (1, m, n, k), lx, &lwt)?; // contiguous (M, d_out)
+    if let Some((bs, lb)) = b {
+        // + b broadcast over rows, with candle's CPU binary kernel.
+        y = y.binary_impl::<Add>(bs, &Layout::contiguous((m, n)), &lb.broadcast_as((m, n))?)?;
+    }
+    Ok((y, Shape::from((m, n))))
 }
 
-/// grad_x = grad_y · W, (M, d_out)·(d_out, d_in); nothing for W.
-fn grad_x(w: &Tensor, grad_res: &Tensor) -> candle_core::Result<Tensor> {
+/// grad_x = grad_y · W, (M, d_out)·(d_out, d_in); nothing for W. Also the base part of
+/// the fused LoRA layer's x gradient.
+pub(crate) fn grad_x(w: &Tensor, grad_res: &Tensor) -> candle_core::Result<Tensor> {
     grad_res.matmul(w)
 }
 
@@ -142,7 +143,7 @@ impl CustomOp2 for FrozenLinear {
         s2: &CpuStorage,
         l2: &Layout,
     ) -> candle_core::Result<(CpuStorage, Shape)> {
-        self.fwd(s1, l1, s2, l2, None)
+        cpu_forward(s1, l1, s2, l2, None)
     }
 
     fn bwd(
@@ -170,7 +171,7 @@ impl CustomOp3 for FrozenLinear {
         s3: &CpuStorage,
         l3: &Layout,
     ) -> candle_core::Result<(CpuStorage, Shape)> {
-        self.fwd(s1, l1, s2, l2, Some((s3, l3)))
+        cpu_forward(s1, l1, s2, l2, Some((s3, l3)))
     }
 
     fn bwd(

@@ -290,7 +290,21 @@ impl LoraLinear {
     }
 
     /// x (B, T, d_in) or (B, d_in); c (B, D) → (B, T, d_out) or (B, d_out).
+    ///
+    /// With a frozen base on the CPU (f32, f64) the base product and the low-rank
+    /// products are one fused op ([`super::mixture`]); otherwise (a trained base, other
+    /// devices and dtypes) [`LoraLinear::forward_composed`]. Both give the same values.
     pub fn forward(&self, x: &Tensor, c: &Tensor) -> Result<Tensor> {
+        self.forward_as(x, c, !self.train_base)
+    }
+
+    /// [`LoraLinear::forward`] from candle's tensor ops (the frozen base through
+    /// [`frozen_linear`]): the reference the fused op is tested against.
+    pub fn forward_composed(&self, x: &Tensor, c: &Tensor) -> Result<Tensor> {
+        self.forward_as(x, c, false)
+    }
+
+    fn forward_as(&self, x: &Tensor, c: &Tensor, fuse: bool) -> Result<Tensor> {
         let cfg = &self.library.cfg;
         let (x3, squeeze) = match x.rank() {
             2 => (x.unsqueeze(1)?, true),
@@ -301,13 +315,24 @@ impl LoraLinear {
         if d_in != cfg.d_in {
             return Err(shape_err("lora forward", format!("x has {d_in} features, layer expects {}", cfg.d_in)));
         }
+        let experts = self.library.expert_tensors();
+        let fused = (fuse && !experts.is_empty() && {
+            let mut ts = vec![&x3, c, &self.weight];
+            ts.extend(self.bias.as_ref());
+            super::mixture::fits(&ts)
+        })
+        .then_some(|a_mix: &Tensor, b_mix: &Tensor, scale: f64| -> Result<Tensor> {
+            Ok(super::mixture::mixture_linear(&x3, &self.weight, self.bias.as_ref(), a_mix, b_mix, cfg.rank, scale)?)
+        });
         // Frozen base: backward computes no gradient for W0 or b0 (see `super::frozen`).
-        let mut y = if self.train_base {
+        // The fused op computes it itself.
+        let mut y = if fused.is_some() {
+            Tensor::zeros(0, x3.dtype(), x3.device())? // replaced below
+        } else if self.train_base {
             super::frozen::trainable_linear(&x3, &self.weight, self.bias.as_ref())?
         } else {
             frozen_linear(&x3, &self.weight, self.bias.as_ref())?
         }; // (B, T, d_out)
-        let experts = self.library.expert_tensors();
         let d = experts.len();
         if d == 0 {
             return Ok(if squeeze { y.squeeze(1)? } else { y });
@@ -322,13 +347,23 @@ impl LoraLinear {
                 Tensor::stack(&experts.iter().map(|e| e.0.flatten_all()).collect::<candle_core::Result<Vec<_>>>()?, 0)?; // (D, d_in·r)
             let b_all =
                 Tensor::stack(&experts.iter().map(|e| e.1.flatten_all()).collect::<candle_core::Result<Vec<_>>>()?, 0)?; // (D, r·d_out)
-            let a_mix = c.matmul(&a_all)?.reshape((b, d_in, r))?; // (B, d_in, r)
-            let b_mix = c.matmul(&b_all)?.reshape((b, r, cfg.d_out))?; // (B, r, d_out)
-            let delta = x3.matmul(&a_mix)?.matmul(&b_mix)?; // (B, T, d_out)
+            let a_mix = c.matmul(&a_all)?; // (B, d_in·r)
+            let b_mix = c.matmul(&b_all)?; // (B, r·d_out)
+            let (a_mix, b_mix) = if fused.is_some() {
+                (a_mix, b_mix) // the fused op reads them flat
+            } else {
+                (a_mix.reshape((b, d_in, r))?, b_mix.reshape((b, r, cfg.d_out))?)
+            };
             let scale = cfg.alpha / r as f64;
-            // At alpha = r (the paper's rank 16) the scale is 1: multiplying by it changes
-            // no value, so the (B, T, d_out) pass and its node in the backward are skipped.
-            y = if scale == 1.0 { (y + delta)? } else { (y + (delta * scale)?)? };
+            if let Some(fused) = fused {
+                y = fused(&a_mix, &b_mix, scale)?;
+            } else {
+                let delta = x3.matmul(&a_mix)?.matmul(&b_mix)?; // (B, T, d_out)
+                                                                // At alpha = r (the paper's rank 16) the scale is 1: multiplying by it
+                                                                // changes no value, so the (B, T, d_out) pass and its node in the backward
+                                                                // are skipped.
+                y = if scale == 1.0 { (y + delta)? } else { (y + (delta * scale)?)? };
+            }
             if cfg.bias_experts {
                 let biases = experts
                     .iter()

@@ -25,6 +25,7 @@ pub mod l2m;
 pub mod lifelong;
 pub mod lora;
 pub mod method;
+pub mod mixture;
 pub mod normalize;
 pub mod packnet;
 pub mod policy;

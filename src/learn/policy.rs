@@ -343,6 +343,10 @@ pub struct Policy {
     pub head: Vec<LoraLinear>, // hidden, hidden, out
     /// The inputs' standardisation (from `cfg.input_stats`), applied inside `forward`.
     pub norm: InputNorm,
+    /// Whether the temporal sub-module's own tensors (position and kind embeddings, layer
+    /// norms) train; when they do not, `forward` reads them detached, so the backward pass
+    /// computes no gradient for them (as `frozen_linear` for the frozen weights).
+    temporal_trains: bool,
     device: Device,
 }
 
@@ -430,7 +434,23 @@ impl Policy {
             None => None,
         };
         let norm = InputNorm::new(&cfg, &device)?;
-        Ok(Policy { cfg, tap, vision, text, joint, gripper, film, pos, kinds, layers, ln_f, head, norm, device })
+        Ok(Policy {
+            cfg,
+            tap,
+            vision,
+            text,
+            joint,
+            gripper,
+            film,
+            pos,
+            kinds,
+            layers,
+            ln_f,
+            head,
+            norm,
+            temporal_trains: false,
+            device,
+        })
     }
 
     pub fn device(&self) -> &Device {
@@ -502,6 +522,7 @@ impl Policy {
             tap.set_trainable(on(VISION));
         }
         let t = on(TEMPORAL);
+        self.temporal_trains = t;
         for l in &mut self.layers {
             l.attn.k.trainable = t;
             l.attn.out.trainable = t;
@@ -613,18 +634,20 @@ impl Policy {
         }
         let n = tokens.len();
         let x0 = Tensor::stack(&tokens, 2)?; // (B, T, N, E)
-        let x0 = x0.broadcast_add(&self.kinds.reshape((1, 1, n, e))?)?;
-        let x0 = x0.broadcast_add(&self.pos.narrow(0, 0, t)?.reshape((1, t, 1, e))?)?;
+                                             // the temporal sub-module's own tensors, detached while its base is frozen
+        let own = |t: &Tensor| if self.temporal_trains { t.clone() } else { t.detach() };
+        let ln = |x: &Tensor, (g, b): &(Tensor, Tensor)| layer_norm(x, &own(g), &own(b), 1e-5);
+        let x0 = x0.broadcast_add(&own(&self.kinds).reshape((1, 1, n, e))?)?;
+        let x0 = x0.broadcast_add(&own(&self.pos).narrow(0, 0, t)?.reshape((1, t, 1, e))?)?;
         let x0 = x0.reshape((b, t * n, e))?;
         let mut h = self.film.forward(&text, &x0, &groups[FUSION])?; // (B, T·N, E)
         for layer in &self.layers {
-            let a = layer.attn.forward(&layer_norm(&h, &layer.ln1.0, &layer.ln1.1, 1e-5)?, &groups[TEMPORAL])?;
+            let a = layer.attn.forward(&ln(&h, &layer.ln1)?, &groups[TEMPORAL])?;
             h = (h + drop(&a, cfg.dropout, dropout.as_deref_mut())?)?;
-            let m =
-                layer.fc2.forward(&gelu(&layer.fc1.forward(&layer_norm(&h, &layer.ln2.0, &layer.ln2.1, 1e-5)?)?)?)?;
+            let m = layer.fc2.forward(&gelu(&layer.fc1.forward(&ln(&h, &layer.ln2)?)?)?)?;
             h = (h + drop(&m, cfg.dropout, dropout.as_deref_mut())?)?;
         }
-        let h = layer_norm(&h, &self.ln_f.0, &self.ln_f.1, 1e-5)?;
+        let h = ln(&h, &self.ln_f)?;
         let j = h.reshape((b, t, n, e))?.narrow(2, 0, 1)?.squeeze(2)?; // joint tokens (B, T, E)
         let z = gelu(&self.head[0].forward(&j, &groups[HEAD])?)?;
         let z = gelu(&self.head[1].forward(&z, &groups[HEAD])?)?;

@@ -25,7 +25,7 @@ use candle_core::backend::BackendStorage;
 use candle_core::{CpuStorage, CustomOp3, Layout, Result, Shape, Tensor};
 use rayon::prelude::*;
 
-use super::kernel::{dot, slice, Real};
+use super::kernel::{dot, product, slice, Real};
 
 /// Sizes of one application: heads and tokens per step (the mask's block size).
 #[derive(Clone, Copy, Debug)]
@@ -90,55 +90,6 @@ impl<'a, T: Real> Inputs<'a, T> {
     }
 }
 
-/// dst (m × n, row stride `dst_rs`) = lhs (m × k) · rhs (k × n), strides in elements,
-/// single-threaded: the product candle's matmul computes for these sizes (candle calls
-/// `gemm` with the same flags; `gemm`'s threads split rows and columns, never the sum).
-#[allow(clippy::too_many_arguments)]
-fn product<T: Real>(
-    m: usize,
-    n: usize,
-    k: usize,
-    dst: &mut [T],
-    dst_rs: usize,
-    lhs: &[T],
-    lhs_rs: usize,
-    lhs_cs: usize,
-    rhs: &[T],
-    rhs_rs: usize,
-    rhs_cs: usize,
-) {
-    // every element addressed lies inside its slice
-    debug_assert!(m == 0 || n == 0 || (m - 1) * dst_rs + n <= dst.len());
-    debug_assert!(m == 0 || k == 0 || (m - 1) * lhs_rs + (k - 1) * lhs_cs < lhs.len());
-    debug_assert!(k == 0 || n == 0 || (k - 1) * rhs_rs + (n - 1) * rhs_cs < rhs.len());
-    // SAFETY: the strides above keep every read and write inside the slices; `dst` is
-    // borrowed mutably, so it aliases neither input.
-    #[allow(unsafe_code)]
-    unsafe {
-        gemm::gemm(
-            m,
-            n,
-            k,
-            dst.as_mut_ptr(),
-            1,
-            dst_rs as isize,
-            false,
-            lhs.as_ptr(),
-            lhs_cs as isize,
-            lhs_rs as isize,
-            rhs.as_ptr(),
-            rhs_cs as isize,
-            rhs_rs as isize,
-            T::zero(),
-            T::one(),
-            false,
-            false,
-            false,
-            gemm::Parallelism::None,
-        )
-    }
-}
-
 /// One head of one batch element, copied out contiguously as the composed form's head
 /// split copies it: q_h, v_h (L × hd) and k_hᵀ (hd × L).
 struct Head<T> {
@@ -151,11 +102,15 @@ impl<T: Real> Head<T> {
     fn new(x: &Inputs<T>, batch: usize, head: usize, hd: usize) -> Self {
         let (l, dim) = (x.l, x.dim);
         let base = batch * l * dim + head * hd;
-        let rows = |a: &[T]| -> Vec<T> {
-            (0..l).flat_map(|i| a[base + i * dim..base + i * dim + hd].iter().copied()).collect()
-        };
-        let (q, k, v) = (rows(x.q), rows(x.k), rows(x.v));
-        let kt = (0..hd).flat_map(|c| (0..l).map(move |i| (c, i))).map(|(c, i)| k[i * hd + c]).collect();
+        let (q, v) = (head_rows(x.q, base, l, dim, hd), head_rows(x.v, base, l, dim, hd));
+        // k_hᵀ (hd × L): row c holds column c of the head's keys
+        let mut kt = vec![T::zero(); hd * l];
+        for i in 0..l {
+            let row = &x.k[base + i * dim..base + i * dim + hd];
+            for (c, &v) in row.iter().enumerate() {
+                kt[c * l + i] = v;
+            }
+        }
         Head { q, v, kt }
     }
 
@@ -176,6 +131,16 @@ impl<T: Real> Head<T> {
             super::softmax::row(srow, prow);
         }
     }
+}
+
+/// One head's (L × hd) rows of a batch element's (L × dim) block starting at `base`,
+/// copied out contiguously.
+fn head_rows<T: Real>(a: &[T], base: usize, l: usize, dim: usize, hd: usize) -> Vec<T> {
+    let mut out = Vec::with_capacity(l * hd);
+    for i in 0..l {
+        out.extend_from_slice(&a[base + i * dim..base + i * dim + hd]);
+    }
+    out
 }
 
 /// Writes a head's (L × hd) rows into its columns of a batch element's (L × dim) block.
@@ -298,7 +263,7 @@ impl AttentionBwd {
                 head.probabilities(l, hd, n, &mut s, &mut p);
                 // the output's gradient in the head's layout
                 let base = b * l * dim + h * hd;
-                let g: Vec<T> = (0..l).flat_map(|i| go[base + i * dim..base + i * dim + hd].iter().copied()).collect();
+                let g = head_rows(go, base, l, dim, hd);
                 // dP = dO·v_hᵀ, dv = Pᵀ·dO (candle's matmul backward: grad·rhsᵀ, lhsᵀ·grad)
                 product(l, l, hd, &mut dp, l, &g, hd, 1, &head.v, 1, hd);
                 product(l, hd, l, &mut o, hd, &p, 1, l, &g, hd, 1);

@@ -1,5 +1,7 @@
-//! CPU plumbing shared by the fused ops: the float types they run on, their inputs as
-//! contiguous slices, row sums, and the fixed partition of rows into parallel tasks.
+//! CPU plumbing shared by the fused ops (and the learner's fused LoRA layer,
+//! `crate::learn::mixture`): the float types they run on, their inputs as contiguous
+//! slices, single-threaded `gemm` products, row sums, and the fixed partition of rows
+//! into parallel tasks.
 //!
 //! Determinism: every output row is computed by one task from its own input row, so the
 //! split between threads cannot change a bit. Sums over rows (layer norm's dγ, dβ) add
@@ -13,14 +15,14 @@ use rayon::prelude::*;
 const GRAIN: usize = 16 * 1024;
 
 /// The float types with fused CPU kernels.
-pub(super) trait Real: WithDType {
+pub(crate) trait Real: WithDType {
     fn exp(self) -> Self;
     fn sqrt(self) -> Self;
 }
 
 impl Real for f32 {
     fn exp(self) -> Self {
-        f32::exp(self)
+        exp_f32(self)
     }
     fn sqrt(self) -> Self {
         f32::sqrt(self)
@@ -36,9 +38,49 @@ impl Real for f64 {
     }
 }
 
+/// e^x in f32 without a library call, so that the element loops of softmax and GELU
+/// vectorise: e^x = 2^k · e^r with k = round(x·log₂e) and r = x − k·ln 2 (ln 2 in two
+/// parts, the first exact in a product with k), e^r by Cephes' degree-7 polynomial on
+/// |r| ≤ ln 2 / 2, and 2^k applied as two normal powers of two. Within 2 ulp of the
+/// correctly rounded value wherever e^x is a normal float; exactly 0 below that (−∞
+/// included), +∞ above ln(f32::MAX), NaN kept.
+pub(crate) fn exp_f32(x: f32) -> f32 {
+    const LN2_HI: f32 = 0.693_359_4; // 355/512
+    const LN2_LO: f32 = -2.121_944_4e-4;
+    // 1.5·2²³: adding and subtracting it rounds |t| < 2²² to the nearest integer
+    const ROUND: f32 = 12_582_912.0;
+    const LO: f32 = -87.336_55; // ln of the smallest normal f32
+    const HI: f32 = 88.722_84; // ln f32::MAX
+    let xc = x.clamp(LO, HI);
+    let kr = xc * std::f32::consts::LOG2_E + ROUND;
+    let k = kr - ROUND;
+    let r = (xc - k * LN2_HI) - k * LN2_LO;
+    let p = 1.987_569_1e-4_f32;
+    let p = p * r + 1.398_199_9e-3;
+    let p = p * r + 8.333_452e-3;
+    let p = p * r + 4.166_579_6e-2;
+    let p = p * r + 1.666_666_5e-1;
+    let p = p * r + 0.5;
+    let er = (p * r) * r + r + 1.0;
+    // k ∈ [−126, 128] is the low mantissa bits of kr (read as bits, not by a float to
+    // integer conversion, which would not vectorise); 2^k as 2^(k>>1) · 2^(k − k>>1),
+    // both normal
+    let ki = kr.to_bits() as i32 - ROUND.to_bits() as i32;
+    let (k1, k2) = (ki >> 1, ki - (ki >> 1));
+    let pow2 = |e: i32| f32::from_bits(((e + 127) as u32) << 23);
+    let y = er * pow2(k1) * pow2(k2);
+    if x < LO {
+        0.0
+    } else if x > HI {
+        f32::INFINITY
+    } else {
+        y
+    }
+}
+
 /// Whether the fused kernels take these tensors: all on the CPU, all f32 or all f64.
 /// Anything else (CUDA, Metal, half types) takes the composed form.
-pub(super) fn supported(ts: &[&Tensor]) -> bool {
+pub(crate) fn supported(ts: &[&Tensor]) -> bool {
     let Some(first) = ts.first() else { return false };
     let dtype = first.dtype();
     matches!(dtype, DType::F32 | DType::F64) && ts.iter().all(|t| t.device().is_cpu() && t.dtype() == dtype)
@@ -46,7 +88,7 @@ pub(super) fn supported(ts: &[&Tensor]) -> bool {
 
 /// The elements of a contiguous input (the public functions make every input contiguous
 /// before applying an op).
-pub(super) fn slice<'a, T: Real>(s: &'a CpuStorage, l: &Layout, op: &'static str) -> Result<&'a [T]> {
+pub(crate) fn slice<'a, T: Real>(s: &'a CpuStorage, l: &Layout, op: &'static str) -> Result<&'a [T]> {
     let Some((start, end)) = l.contiguous_offsets() else { candle_core::bail!("{op}: input is not contiguous") };
     Ok(&T::cpu_storage_as_slice(s)?[start..end])
 }
@@ -126,9 +168,86 @@ fn fold8<T: Real>(a: [T; 8]) -> T {
     ((a[0] + a[4]) + (a[2] + a[6])) + ((a[1] + a[5]) + (a[3] + a[7]))
 }
 
+/// dst (m × n, row stride `dst_rs`) = lhs (m × k) · rhs (k × n), strides in elements,
+/// single-threaded: the product candle's matmul computes for these sizes (candle calls
+/// `gemm` with the same flags; `gemm`'s threads split rows and columns, never the sum).
+#[allow(clippy::too_many_arguments)]
+pub(crate) fn product<T: Real>(
+    m: usize,
+    n: usize,
+    k: usize,
+    dst: &mut [T],
+    dst_rs: usize,
+    lhs: &[T],
+    lhs_rs: usize,
+    lhs_cs: usize,
+    rhs: &[T],
+    rhs_rs: usize,
+    rhs_cs: usize,
+) {
+    // every element addressed lies inside its slice
+    debug_assert!(m == 0 || n == 0 || (m - 1) * dst_rs + n <= dst.len());
+    debug_assert!(m == 0 || k == 0 || (m - 1) * lhs_rs + (k - 1) * lhs_cs < lhs.len());
+    debug_assert!(k == 0 || n == 0 || (k - 1) * rhs_rs + (n - 1) * rhs_cs < rhs.len());
+    // SAFETY: the strides above keep every read and write inside the slices; `dst` is
+    // borrowed mutably, so it aliases neither input.
+    #[allow(unsafe_code)]
+    unsafe {
+        gemm::gemm(
+            m,
+            n,
+            k,
+            dst.as_mut_ptr(),
+            1,
+            dst_rs as isize,
+            false,
+            lhs.as_ptr(),
+            lhs_cs as isize,
+            lhs_rs as isize,
+            rhs.as_ptr(),
+            rhs_cs as isize,
+            rhs_rs as isize,
+            T::zero(),
+            T::one(),
+            false,
+            false,
+            false,
+            gemm::Parallelism::None,
+        )
+    }
+}
+
+#[cfg(test)]
+mod exp_tests {
+    use super::exp_f32;
+
+    /// Against f64's exp rounded to f32, over the whole range in small steps: at most 2 ulp
+    /// apart where the result is a normal float, exactly 0 below the range, NaN kept.
+    #[test]
+    fn exp_f32_is_within_two_ulp() {
+        let mut worst = 0u32;
+        let mut x = -87.33f32;
+        while x <= 88.72 {
+            let want = (x as f64).exp() as f32;
+            let got = exp_f32(x);
+            let ulp = (got.to_bits() as i64 - want.to_bits() as i64).unsigned_abs() as u32;
+            worst = worst.max(ulp);
+            assert!(ulp <= 2, "exp({x}) = {got}, want {want} ({ulp} ulp)");
+            x += 0.000_731;
+        }
+        assert!(worst > 0, "no rounding difference at all: the test did not exercise the polynomial");
+        assert_eq!(exp_f32(0.0), 1.0);
+        assert_eq!(exp_f32(f32::NEG_INFINITY), 0.0);
+        assert_eq!(exp_f32(-100.0), 0.0);
+        assert!(exp_f32(f32::NAN).is_nan());
+        assert_eq!(exp_f32(89.0), f32::INFINITY);
+        assert_eq!(exp_f32(f32::INFINITY), f32::INFINITY);
+    }
+}
+
 /// Test helpers shared by the fused ops' tests.
 #[cfg(test)]
-pub(super) mod testing {
+pub(crate) mod testing {
     use candle_core::{DType, Device, Tensor, Var};
 
     use crate::rng::SplitMix64;
