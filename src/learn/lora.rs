@@ -304,6 +304,16 @@ impl LoraLinear {
         self.forward_as(x, c, false)
     }
 
+    /// x·W0ᵀ + b0: trained (pretraining, full fine-tuning) or frozen (backward computes no
+    /// gradient for W0 or b0, see `super::frozen`).
+    fn base_linear(&self, x: &Tensor) -> Result<Tensor> {
+        if self.train_base {
+            super::frozen::trainable_linear(x, &self.weight, self.bias.as_ref())
+        } else {
+            frozen_linear(x, &self.weight, self.bias.as_ref())
+        }
+    }
+
     fn forward_as(&self, x: &Tensor, c: &Tensor, fuse: bool) -> Result<Tensor> {
         let cfg = &self.library.cfg;
         let (x3, squeeze) = match x.rank() {
@@ -316,62 +326,50 @@ impl LoraLinear {
             return Err(shape_err("lora forward", format!("x has {d_in} features, layer expects {}", cfg.d_in)));
         }
         let experts = self.library.expert_tensors();
-        let fused = (fuse && !experts.is_empty() && {
-            let mut ts = vec![&x3, c, &self.weight];
-            ts.extend(self.bias.as_ref());
-            super::mixture::fits(&ts)
-        })
-        .then_some(|a_mix: &Tensor, b_mix: &Tensor, scale: f64| -> Result<Tensor> {
-            Ok(super::mixture::mixture_linear(&x3, &self.weight, self.bias.as_ref(), a_mix, b_mix, cfg.rank, scale)?)
-        });
-        // Frozen base: backward computes no gradient for W0 or b0 (see `super::frozen`).
-        // The fused op computes it itself.
-        let mut y = if fused.is_some() {
-            Tensor::zeros(0, x3.dtype(), x3.device())? // replaced below
-        } else if self.train_base {
-            super::frozen::trainable_linear(&x3, &self.weight, self.bias.as_ref())?
-        } else {
-            frozen_linear(&x3, &self.weight, self.bias.as_ref())?
-        }; // (B, T, d_out)
         let d = experts.len();
         if d == 0 {
+            let y = self.base_linear(&x3)?;
             return Ok(if squeeze { y.squeeze(1)? } else { y });
         }
         let (cb, cd) = c.dims2()?;
         if cb != b || cd != d {
             return Err(shape_err("lora forward", format!("coefficients are ({cb}, {cd}), expected ({b}, {d})")));
         }
-        if d > 0 {
-            let r = cfg.rank;
-            let a_all =
-                Tensor::stack(&experts.iter().map(|e| e.0.flatten_all()).collect::<candle_core::Result<Vec<_>>>()?, 0)?; // (D, d_in·r)
-            let b_all =
-                Tensor::stack(&experts.iter().map(|e| e.1.flatten_all()).collect::<candle_core::Result<Vec<_>>>()?, 0)?; // (D, r·d_out)
-            let a_mix = c.matmul(&a_all)?; // (B, d_in·r)
-            let b_mix = c.matmul(&b_all)?; // (B, r·d_out)
-            let (a_mix, b_mix) = if fused.is_some() {
-                (a_mix, b_mix) // the fused op reads them flat
+        let r = cfg.rank;
+        let stack = |part: fn(&(Tensor, Tensor, Option<Tensor>)) -> &Tensor| -> Result<Tensor> {
+            Ok(Tensor::stack(
+                &experts.iter().map(|e| part(e).flatten_all()).collect::<candle_core::Result<Vec<_>>>()?,
+                0,
+            )?)
+        };
+        let a_mix = c.matmul(&stack(|e| &e.0)?)?; // (B, d_in·r)
+        let b_mix = c.matmul(&stack(|e| &e.1)?)?; // (B, r·d_out)
+        let scale = cfg.alpha / r as f64;
+        let fused = fuse && {
+            let mut ts = vec![&x3, c, &self.weight];
+            ts.extend(self.bias.as_ref());
+            super::mixture::fits(&ts)
+        };
+        let mut y = if fused {
+            super::mixture::mixture_linear(&x3, &self.weight, self.bias.as_ref(), &a_mix, &b_mix, r, scale)?
+        } else {
+            let y = self.base_linear(&x3)?; // (B, T, d_out)
+            let delta = x3.matmul(&a_mix.reshape((b, d_in, r))?)?.matmul(&b_mix.reshape((b, r, cfg.d_out))?)?;
+            // At alpha = r (the paper's rank 16) the scale is 1: multiplying by it changes
+            // no value, so the (B, T, d_out) pass and its node in the backward are skipped.
+            if scale == 1.0 {
+                (y + delta)?
             } else {
-                (a_mix.reshape((b, d_in, r))?, b_mix.reshape((b, r, cfg.d_out))?)
-            };
-            let scale = cfg.alpha / r as f64;
-            if let Some(fused) = fused {
-                y = fused(&a_mix, &b_mix, scale)?;
-            } else {
-                let delta = x3.matmul(&a_mix)?.matmul(&b_mix)?; // (B, T, d_out)
-                                                                // At alpha = r (the paper's rank 16) the scale is 1: multiplying by it
-                                                                // changes no value, so the (B, T, d_out) pass and its node in the backward
-                                                                // are skipped.
-                y = if scale == 1.0 { (y + delta)? } else { (y + (delta * scale)?)? };
+                (y + (delta * scale)?)?
             }
-            if cfg.bias_experts {
-                let biases = experts
-                    .iter()
-                    .map(|e| e.2.clone().ok_or_else(|| shape_err("lora forward", "an expert lacks its bias")))
-                    .collect::<Result<Vec<_>>>()?;
-                let bias_all = Tensor::stack(&biases, 0)?; // (D, d_out)
-                y = y.broadcast_add(&c.matmul(&bias_all)?.unsqueeze(1)?)?; // + (B, 1, d_out)
-            }
+        };
+        if cfg.bias_experts {
+            let biases = experts
+                .iter()
+                .map(|e| e.2.clone().ok_or_else(|| shape_err("lora forward", "an expert lacks its bias")))
+                .collect::<Result<Vec<_>>>()?;
+            let bias_all = Tensor::stack(&biases, 0)?; // (D, d_out)
+            y = y.broadcast_add(&c.matmul(&bias_all)?.unsqueeze(1)?)?; // + (B, 1, d_out)
         }
         Ok(if squeeze { y.squeeze(1)? } else { y })
     }

@@ -130,17 +130,19 @@ impl Mixture {
         let mut xa = vec![T::zero(); b * t * r];
         let scale = (self.scale != 1.0).then(|| T::from_f64(self.scale));
         if t > 0 && r > 0 && d_out > 0 {
-            y.par_chunks_mut(t * d_out).zip(xa.par_chunks_mut(t * r)).enumerate().for_each(|(s, (ys, xas))| {
+            // one (T × d_out) scratch per rayon job, not per sample
+            let scratch = || vec![T::zero(); t * d_out];
+            let rows = y.par_chunks_mut(t * d_out).zip(xa.par_chunks_mut(t * r)).enumerate();
+            rows.for_each_init(scratch, |delta, (s, (ys, xas))| {
                 let xs = &x[s * t * d_in..(s + 1) * t * d_in];
                 let a = &am[s * d_in * r..(s + 1) * d_in * r];
                 let bb = &bm[s * r * d_out..(s + 1) * r * d_out];
                 // x_b·A_b (T × r), then its product with B_b (T × d_out)
                 product(t, r, d_in, xas, r, xs, d_in, 1, a, r, 1);
-                let mut delta = vec![T::zero(); t * d_out];
-                product(t, d_out, r, &mut delta, d_out, xas, r, 1, bb, d_out, 1);
+                product(t, d_out, r, delta, d_out, xas, r, 1, bb, d_out, 1);
                 match scale {
-                    None => ys.iter_mut().zip(&delta).for_each(|(y, &d)| *y += d),
-                    Some(s) => ys.iter_mut().zip(&delta).for_each(|(y, &d)| *y += d * s + T::zero()),
+                    None => ys.iter_mut().zip(delta.iter()).for_each(|(y, &d)| *y += d),
+                    Some(s) => ys.iter_mut().zip(delta.iter()).for_each(|(y, &d)| *y += d * s + T::zero()),
                 }
             });
         }
@@ -149,7 +151,7 @@ impl Mixture {
         Ok((T::to_cpu_storage_owned(y), Shape::from((b, t, d_out))))
     }
 
-    /// (dx, da, db) as flat vectors: dx = G·W0 (`base`) plus each sample's
+    /// (dx, da, db) shaped as x, a_mix, b_mix: dx = G·W0 (`base`) plus each sample's
     /// (Gs·B_bᵀ)·A_bᵀ, da_b = x_bᵀ·(Gs·B_bᵀ), db_b = (x_b·A_b)ᵀ·Gs, where Gs = s·G.
     #[allow(clippy::too_many_arguments)]
     fn bwd_cpu<T: Real>(
@@ -160,8 +162,9 @@ impl Mixture {
         xa: &Tensor,
         base: &Tensor,
         gs: &Tensor,
-    ) -> candle_core::Result<(Vec<T>, Vec<T>, Vec<T>)> {
+    ) -> candle_core::Result<(Tensor, Tensor, Tensor)> {
         let (b, t, d_in) = x.dims3()?;
+        let x_shape = x.shape().clone();
         let r = self.rank;
         let d_out = gs.dim(2)?;
         let (xs, xl) = cpu(x, "x")?;
@@ -184,24 +187,31 @@ impl Mixture {
                 .zip(da.par_chunks_mut(d_in * r))
                 .zip(db.par_chunks_mut(r * d_out))
                 .enumerate()
-                .for_each(|(s, ((dxs, das), dbs))| {
-                    let xs = &x[s * t * d_in..(s + 1) * t * d_in];
-                    let a = &am[s * d_in * r..(s + 1) * d_in * r];
-                    let bb = &bm[s * r * d_out..(s + 1) * r * d_out];
-                    let xas = &xa[s * t * r..(s + 1) * t * r];
-                    let gs = &g[s * t * d_out..(s + 1) * t * d_out];
-                    // candle's matmul backward of (x·A)·B: grad·Bᵀ and (x·A)ᵀ·grad
-                    let mut dxa = vec![T::zero(); t * r];
-                    product(t, r, d_out, &mut dxa, r, gs, d_out, 1, bb, 1, d_out);
-                    product(r, d_out, t, dbs, d_out, xas, 1, r, gs, d_out, 1);
-                    // of x·A: d(x·A)·Aᵀ and xᵀ·d(x·A)
-                    let mut part = vec![T::zero(); t * d_in];
-                    product(t, d_in, r, &mut part, d_in, &dxa, r, 1, a, 1, r);
-                    dxs.iter_mut().zip(&part).for_each(|(d, &p)| *d += p);
-                    product(d_in, r, t, das, r, xs, 1, d_in, &dxa, r, 1);
-                });
+                // (T × r) and (T × d_in) scratch per rayon job, not per sample
+                .for_each_init(
+                    || (vec![T::zero(); t * r], vec![T::zero(); t * d_in]),
+                    |(dxa, part), (s, ((dxs, das), dbs))| {
+                        let xs = &x[s * t * d_in..(s + 1) * t * d_in];
+                        let a = &am[s * d_in * r..(s + 1) * d_in * r];
+                        let bb = &bm[s * r * d_out..(s + 1) * r * d_out];
+                        let xas = &xa[s * t * r..(s + 1) * t * r];
+                        let gs = &g[s * t * d_out..(s + 1) * t * d_out];
+                        // candle's matmul backward of (x·A)·B: grad·Bᵀ and (x·A)ᵀ·grad
+                        product(t, r, d_out, dxa, r, gs, d_out, 1, bb, 1, d_out);
+                        product(r, d_out, t, dbs, d_out, xas, 1, r, gs, d_out, 1);
+                        // of x·A: d(x·A)·Aᵀ and xᵀ·d(x·A)
+                        product(t, d_in, r, part, d_in, dxa, r, 1, a, 1, r);
+                        dxs.iter_mut().zip(part.iter()).for_each(|(d, &p)| *d += p);
+                        product(d_in, r, t, das, r, xs, 1, d_in, dxa, r, 1);
+                    },
+                );
         }
-        Ok((dx, da, db))
+        let dev = &Device::Cpu;
+        Ok((
+            Tensor::from_vec(dx, x_shape, dev)?,
+            Tensor::from_vec(da, a_mix.shape(), dev)?,
+            Tensor::from_vec(db, b_mix.shape(), dev)?,
+        ))
     }
 }
 
@@ -248,22 +258,8 @@ impl CustomOp3 for Mixture {
         let base = grad_x(&self.weight, &grad.reshape((b * t, d_out))?)?.contiguous()?;
         let gs = if self.scale == 1.0 { grad.clone() } else { grad.affine(self.scale, 0.0)? };
         let (dx, da, db) = match x.dtype() {
-            candle_core::DType::F32 => {
-                let (dx, da, db) = self.bwd_cpu::<f32>(x, a_mix, b_mix, &xa, &base, &gs)?;
-                (
-                    Tensor::from_vec(dx, x.shape(), &Device::Cpu)?,
-                    Tensor::from_vec(da, a_mix.shape(), &Device::Cpu)?,
-                    Tensor::from_vec(db, b_mix.shape(), &Device::Cpu)?,
-                )
-            }
-            candle_core::DType::F64 => {
-                let (dx, da, db) = self.bwd_cpu::<f64>(x, a_mix, b_mix, &xa, &base, &gs)?;
-                (
-                    Tensor::from_vec(dx, x.shape(), &Device::Cpu)?,
-                    Tensor::from_vec(da, a_mix.shape(), &Device::Cpu)?,
-                    Tensor::from_vec(db, b_mix.shape(), &Device::Cpu)?,
-                )
-            }
+            candle_core::DType::F32 => self.bwd_cpu::<f32>(x, a_mix, b_mix, &xa, &base, &gs)?,
+            candle_core::DType::F64 => self.bwd_cpu::<f64>(x, a_mix, b_mix, &xa, &base, &gs)?,
             d => candle_core::bail!("mixture_linear backward: fused kernel takes f32 or f64, got {d:?}"),
         };
         Ok((Some(dx), Some(da), Some(db)))
