@@ -6,17 +6,21 @@
 //! matmul (and a grad-store entry) per backward pass. This custom op skips it: its `bwd`
 //! returns `None` for W and b.
 //!
-//! The CPU forward calls candle's own CPU kernels on the storages: the matmul (the weight
-//! read transposed through its layout, no copy), then the broadcast bias add, so it costs
-//! what `x.matmul(&w.t())?.broadcast_add(b)` costs. Float dtypes on the CPU take the
-//! custom op; other devices (CUDA, Metal) fall back to that plain composition (correct,
-//! but the W gradient is computed and discarded as before): no GPU forward is written.
+//! On the CPU, f32 and f64 products are candle's own `gemm` call (the weight read
+//! transposed through its layout, no copy) into an output that is not zero-filled first,
+//! with the bias written into it before the product is added (`ops::kernel::product_new`):
+//! two fewer passes over the output than `x.matmul(&w.t())?.broadcast_add(b)`, and one
+//! fewer for the backward's grad_y · W. f16 and bf16 take candle's CPU matmul and
+//! broadcast add; other devices (CUDA, Metal) fall back to that plain composition
+//! (correct, but the W gradient is computed and discarded as before): no GPU forward is
+//! written.
 
 use candle_core::backend::BackendStorage;
 use candle_core::op::Add;
-use candle_core::{CpuStorage, CustomOp2, CustomOp3, DType, Layout, Shape, Tensor};
+use candle_core::{CpuStorage, CustomOp2, CustomOp3, DType, Layout, Shape, Storage, Tensor};
 
 use super::{shape_err, Result};
+use crate::ops::kernel::{product_new, slice, supported, Real, Start};
 
 /// y = x·Wᵀ + b; x (…, d_in), w (d_out, d_in), b (d_out) → y (…, d_out). Backward gives
 /// the gradient of x only; W and b get none (no grad-store entry, no work).
@@ -93,9 +97,11 @@ impl Lin {
 /// The op: arg1 x (M, d_in), arg2 w (d_out, d_in), optional arg3 b (d_out).
 struct FrozenLinear;
 
-/// The forward on CPU storages: x (M, d_in) · Wᵀ through candle's CPU matmul (W read
-/// transposed through its layout, no copy), then b broadcast over the rows with candle's
-/// CPU binary kernel. Also the base product of the fused LoRA layer (`super::mixture`).
+/// The forward on CPU storages: x (M, d_in) · Wᵀ (W read transposed through its layout,
+/// no copy) + b. f32 and f64 go through [`product_new`]: candle's `gemm` call, but with
+/// no zero fill of the output, and the bias written into it first, so that the bias
+/// costs no pass of its own. Other dtypes take candle's CPU matmul and broadcast add.
+/// Also the base product of the fused LoRA layer (`super::mixture`).
 pub(crate) fn cpu_forward(
     x: &CpuStorage,
     lx: &Layout,
@@ -114,21 +120,86 @@ pub(crate) fn cpu_forward(
     if k != kw {
         candle_core::bail!("frozen_linear: x has {k} features, weight has {kw}");
     }
-    // Wᵀ (d_in, d_out) as a transposed view of W's layout: candle's CPU gemm reads it
-    // in place.
-    let lwt = lw.transpose(0, 1)?;
-    let mut y = x.matmul(w, (1, m, n, k), lx, &lwt)?; // contiguous (M, d_out)
-    if let Some((bs, lb)) = b {
-        // + b broadcast over rows, with candle's CPU binary kernel.
-        y = y.binary_impl::<Add>(bs, &Layout::contiguous((m, n)), &lb.broadcast_as((m, n))?)?;
-    }
+    let bias_contiguous = b.is_none_or(|(_, lb)| lb.is_contiguous());
+    let y = match (x, w) {
+        (CpuStorage::F32(_), CpuStorage::F32(_)) if bias_contiguous => {
+            CpuStorage::F32(forward_real::<f32>(x, lx, w, lw, b, (m, n, k))?)
+        }
+        (CpuStorage::F64(_), CpuStorage::F64(_)) if bias_contiguous => {
+            CpuStorage::F64(forward_real::<f64>(x, lx, w, lw, b, (m, n, k))?)
+        }
+        _ => {
+            // Wᵀ (d_in, d_out) as a transposed view of W's layout: candle's CPU gemm reads
+            // it in place.
+            let lwt = lw.transpose(0, 1)?;
+            let mut y = x.matmul(w, (1, m, n, k), lx, &lwt)?; // contiguous (M, d_out)
+            if let Some((bs, lb)) = b {
+                // + b broadcast over rows, with candle's CPU binary kernel.
+                y = y.binary_impl::<Add>(bs, &Layout::contiguous((m, n)), &lb.broadcast_as((m, n))?)?;
+            }
+            y
+        }
+    };
     Ok((y, Shape::from((m, n))))
 }
 
+/// A strided 2-D operand: its elements from the layout's start, row and column strides.
+fn operand<'a, T: Real>(s: &'a CpuStorage, l: &Layout) -> candle_core::Result<(&'a [T], usize, usize)> {
+    let st = l.stride();
+    Ok((&T::cpu_storage_as_slice(s)?[l.start_offset()..], st[0], st[1]))
+}
+
+fn forward_real<T: Real>(
+    x: &CpuStorage,
+    lx: &Layout,
+    w: &CpuStorage,
+    lw: &Layout,
+    b: Option<(&CpuStorage, &Layout)>,
+    (m, n, k): (usize, usize, usize),
+) -> candle_core::Result<Vec<T>> {
+    let (xs, x_rs, x_cs) = operand::<T>(x, lx)?;
+    // Wᵀ (k × n): row stride W's column stride, column stride W's row stride
+    let (ws, w_rs, w_cs) = operand::<T>(w, lw)?;
+    let start = match b {
+        Some((bs, lb)) => Start::Rows(slice::<T>(bs, lb, "frozen_linear")?),
+        None => Start::Empty,
+    };
+    Ok(product_new((m, n, k), (xs, x_rs, x_cs), (ws, w_cs, w_rs), start))
+}
+
 /// grad_x = grad_y · W, (M, d_out)·(d_out, d_in); nothing for W. Also the base part of
-/// the fused LoRA layer's x gradient.
+/// the fused LoRA layer's x gradient. f32 and f64 on the CPU through [`grad_x_cpu`]
+/// (candle's product without its zero fill), others through candle's matmul.
 pub(crate) fn grad_x(w: &Tensor, grad_res: &Tensor) -> candle_core::Result<Tensor> {
-    grad_res.matmul(w)
+    if !supported(&[w, grad_res]) || grad_res.rank() != 2 {
+        return grad_res.matmul(w);
+    }
+    let g = grad_res.contiguous()?;
+    let m = g.dim(0)?;
+    let d_in = w.dim(1)?;
+    let (gs, gl) = g.storage_and_layout();
+    let (ws, wl) = w.storage_and_layout();
+    let (Storage::Cpu(gs), Storage::Cpu(ws)) = (&*gs, &*ws) else { return grad_res.matmul(w) };
+    let dev = &candle_core::Device::Cpu;
+    match gs {
+        CpuStorage::F32(_) => Tensor::from_vec(grad_x_cpu::<f32>(gs, gl, ws, wl)?, (m, d_in), dev),
+        CpuStorage::F64(_) => Tensor::from_vec(grad_x_cpu::<f64>(gs, gl, ws, wl)?, (m, d_in), dev),
+        _ => grad_res.matmul(w),
+    }
+}
+
+/// grad_y (M, d_out, contiguous) · W (d_out, d_in) as a new row-major (M, d_in) buffer.
+pub(crate) fn grad_x_cpu<T: Real>(
+    g: &CpuStorage,
+    lg: &Layout,
+    w: &CpuStorage,
+    lw: &Layout,
+) -> candle_core::Result<Vec<T>> {
+    let (m, d_out) = lg.shape().dims2()?;
+    let d_in = lw.dims()[1];
+    let gs = slice::<T>(g, lg, "frozen_linear backward")?;
+    let (ws, w_rs, w_cs) = operand::<T>(w, lw)?;
+    Ok(product_new((m, d_in, d_out), (gs, d_out, 1), (ws, w_rs, w_cs), Start::Empty))
 }
 
 impl CustomOp2 for FrozenLinear {

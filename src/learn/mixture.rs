@@ -12,15 +12,18 @@
 //! Composed, the layer is a frozen product, two batched products, a scale and a sum, and
 //! candle's backward materialises a zero tensor and a sum for every node's gradient and
 //! runs each batched rank-r product as one small multi-threaded `gemm` call per sample.
-//! Here it is one graph node: the base product through candle's CPU kernels (as
-//! [`super::frozen::frozen_linear`]), then each sample's two rank-r products as one task
-//! (single-threaded `gemm`, the samples in parallel) added into its rows in place. The
-//! backward gives three gradients (x, A_b, B_b): x's is G·W0 (as `frozen_linear`'s)
-//! plus each sample's low-rank part, added in place.
+//! Here it is one graph node: the base product as [`super::frozen::frozen_linear`]
+//! computes it, then each sample's two rank-r products as one task (single-threaded
+//! `gemm`, the samples in parallel), the second added by `gemm` into the sample's rows
+//! (through a scratch only when the scale is not 1). The backward gives three gradients
+//! (x, A_b, B_b): x's is G·W0 (as `frozen_linear`'s) with each sample's low-rank part
+//! added into it by `gemm`.
 //!
 //! Values: the composed form's products (same sizes, operand layouts and `gemm` flags;
 //! `gemm` never splits an inner sum between threads), the scale applied as candle's
-//! `affine` (v·s + 0), the same sums. So the layer's output and the gradients of A_b and
+//! `affine` (v·s + 0), the same sums; a rank-r product that `gemm` adds into its
+//! destination rounds each element once, fl(y + Σ), as a separate product and `+=` do
+//! (r is below `gemm`'s depth block). So the layer's output and the gradients of A_b and
 //! B_b are the composed form's bit for bit, and so is x's when this layer is x's only
 //! consumer (the tests check it). When x feeds other layers too, candle adds x's
 //! gradients from its consumers in graph order: the composed form adds G·W0 and the
@@ -33,8 +36,8 @@ use candle_core::backend::BackendStorage;
 use candle_core::{CpuStorage, CustomOp3, Device, Layout, Shape, Storage, Tensor};
 use rayon::prelude::*;
 
-use super::frozen::{cpu_forward, grad_x};
-use crate::ops::kernel::{product, slice, supported, Real};
+use super::frozen::{cpu_forward, grad_x_cpu};
+use crate::ops::kernel::{product, slice, supported, Dst, Real};
 
 /// Whether the fused op takes these tensors: all on the CPU, all f32 or all f64.
 pub fn fits(ts: &[&Tensor]) -> bool {
@@ -130,19 +133,22 @@ impl Mixture {
         let mut xa = vec![T::zero(); b * t * r];
         let scale = (self.scale != 1.0).then(|| T::from_f64(self.scale));
         if t > 0 && r > 0 && d_out > 0 {
-            // one (T × d_out) scratch per rayon job, not per sample
-            let scratch = || vec![T::zero(); t * d_out];
+            // a (T × d_out) scratch per rayon job, not per sample, only when a scale ≠ 1
+            // must multiply the product before it is added
+            let scratch = || if scale.is_some() { vec![T::zero(); t * d_out] } else { Vec::new() };
             let rows = y.par_chunks_mut(t * d_out).zip(xa.par_chunks_mut(t * r)).enumerate();
             rows.for_each_init(scratch, |delta, (s, (ys, xas))| {
                 let xs = &x[s * t * d_in..(s + 1) * t * d_in];
                 let a = &am[s * d_in * r..(s + 1) * d_in * r];
                 let bb = &bm[s * r * d_out..(s + 1) * r * d_out];
-                // x_b·A_b (T × r), then its product with B_b (T × d_out)
-                product(t, r, d_in, xas, r, xs, d_in, 1, a, r, 1);
-                product(t, d_out, r, delta, d_out, xas, r, 1, bb, d_out, 1);
+                // x_b·A_b (T × r), then its product with B_b (T × d_out) added to the rows
+                product(Dst::Write, t, r, d_in, xas, r, xs, d_in, 1, a, r, 1);
                 match scale {
-                    None => ys.iter_mut().zip(delta.iter()).for_each(|(y, &d)| *y += d),
-                    Some(s) => ys.iter_mut().zip(delta.iter()).for_each(|(y, &d)| *y += d * s + T::zero()),
+                    None => product(Dst::Add, t, d_out, r, ys, d_out, xas, r, 1, bb, d_out, 1),
+                    Some(s) => {
+                        product(Dst::Write, t, d_out, r, delta, d_out, xas, r, 1, bb, d_out, 1);
+                        ys.iter_mut().zip(delta.iter()).for_each(|(y, &d)| *y += d * s + T::zero());
+                    }
                 }
             });
         }
@@ -160,7 +166,7 @@ impl Mixture {
         a_mix: &Tensor,
         b_mix: &Tensor,
         xa: &Tensor,
-        base: &Tensor,
+        grad: &Tensor,
         gs: &Tensor,
     ) -> candle_core::Result<(Tensor, Tensor, Tensor)> {
         let (b, t, d_in) = x.dims3()?;
@@ -171,7 +177,8 @@ impl Mixture {
         let (a_s, al) = cpu(a_mix, "a_mix")?;
         let (b_s, bl) = cpu(b_mix, "b_mix")?;
         let (xas, xal) = cpu(xa, "x·A")?;
-        let (bs, bl_) = cpu(base, "G·W0")?;
+        let (grs, grl) = cpu(grad, "the gradient")?;
+        let (ws, wl) = cpu(&self.weight, "the weight")?;
         let (gss, gsl) = cpu(gs, "the gradient")?;
         let op = "mixture_linear backward";
         let x = slice::<T>(cpu_storage(&xs), xl, op)?;
@@ -179,7 +186,9 @@ impl Mixture {
         let bm = slice::<T>(cpu_storage(&b_s), bl, op)?;
         let xa = slice::<T>(cpu_storage(&xas), xal, op)?;
         let g = slice::<T>(cpu_storage(&gss), gsl, op)?;
-        let mut dx = slice::<T>(cpu_storage(&bs), bl_, op)?.to_vec();
+        // frozen_linear's gradient of x, G·W0, as the buffer the low-rank parts add to
+        let lg = Layout::contiguous_with_offset((b * t, d_out), grl.start_offset());
+        let mut dx = grad_x_cpu::<T>(cpu_storage(&grs), &lg, cpu_storage(&ws), wl)?;
         let mut da = vec![T::zero(); b * d_in * r];
         let mut db = vec![T::zero(); b * r * d_out];
         if t > 0 && r > 0 && d_in > 0 && d_out > 0 {
@@ -187,22 +196,21 @@ impl Mixture {
                 .zip(da.par_chunks_mut(d_in * r))
                 .zip(db.par_chunks_mut(r * d_out))
                 .enumerate()
-                // (T × r) and (T × d_in) scratch per rayon job, not per sample
+                // a (T × r) scratch per rayon job, not per sample
                 .for_each_init(
-                    || (vec![T::zero(); t * r], vec![T::zero(); t * d_in]),
-                    |(dxa, part), (s, ((dxs, das), dbs))| {
+                    || vec![T::zero(); t * r],
+                    |dxa, (s, ((dxs, das), dbs))| {
                         let xs = &x[s * t * d_in..(s + 1) * t * d_in];
                         let a = &am[s * d_in * r..(s + 1) * d_in * r];
                         let bb = &bm[s * r * d_out..(s + 1) * r * d_out];
                         let xas = &xa[s * t * r..(s + 1) * t * r];
                         let gs = &g[s * t * d_out..(s + 1) * t * d_out];
                         // candle's matmul backward of (x·A)·B: grad·Bᵀ and (x·A)ᵀ·grad
-                        product(t, r, d_out, dxa, r, gs, d_out, 1, bb, 1, d_out);
-                        product(r, d_out, t, dbs, d_out, xas, 1, r, gs, d_out, 1);
+                        product(Dst::Write, t, r, d_out, dxa, r, gs, d_out, 1, bb, 1, d_out);
+                        product(Dst::Write, r, d_out, t, dbs, d_out, xas, 1, r, gs, d_out, 1);
                         // of x·A: d(x·A)·Aᵀ and xᵀ·d(x·A)
-                        product(t, d_in, r, part, d_in, dxa, r, 1, a, 1, r);
-                        dxs.iter_mut().zip(part.iter()).for_each(|(d, &p)| *d += p);
-                        product(d_in, r, t, das, r, xs, 1, d_in, dxa, r, 1);
+                        product(Dst::Add, t, d_in, r, dxs, d_in, dxa, r, 1, a, 1, r);
+                        product(Dst::Write, d_in, r, t, das, r, xs, 1, d_in, dxa, r, 1);
                     },
                 );
         }
@@ -250,16 +258,13 @@ impl CustomOp3 for Mixture {
             .map_err(|_| candle_core::Error::Msg("mixture_linear: poisoned".into()))?
             .clone()
             .ok_or_else(|| candle_core::Error::Msg("mixture_linear: backward before forward".into()))?;
-        let (b, t, _) = x.dims3()?;
-        let d_out = grad.dim(2)?;
         let grad = grad.contiguous()?;
-        // frozen_linear's gradient of x, and the low-rank branch's scaled gradient as the
-        // composed form's `affine` backward gives it
-        let base = grad_x(&self.weight, &grad.reshape((b * t, d_out))?)?.contiguous()?;
+        // the low-rank branch's scaled gradient as the composed form's `affine` backward
+        // gives it
         let gs = if self.scale == 1.0 { grad.clone() } else { grad.affine(self.scale, 0.0)? };
         let (dx, da, db) = match x.dtype() {
-            candle_core::DType::F32 => self.bwd_cpu::<f32>(x, a_mix, b_mix, &xa, &base, &gs)?,
-            candle_core::DType::F64 => self.bwd_cpu::<f64>(x, a_mix, b_mix, &xa, &base, &gs)?,
+            candle_core::DType::F32 => self.bwd_cpu::<f32>(x, a_mix, b_mix, &xa, &grad, &gs)?,
+            candle_core::DType::F64 => self.bwd_cpu::<f64>(x, a_mix, b_mix, &xa, &grad, &gs)?,
             d => candle_core::bail!("mixture_linear backward: fused kernel takes f32 or f64, got {d:?}"),
         };
         Ok((Some(dx), Some(da), Some(db)))

@@ -25,7 +25,7 @@ use candle_core::backend::BackendStorage;
 use candle_core::{CpuStorage, CustomOp3, Layout, Result, Shape, Tensor};
 use rayon::prelude::*;
 
-use super::kernel::{dot, product, slice, Real};
+use super::kernel::{dot, product, slice, Dst, Real};
 
 /// Sizes of one application: heads and tokens per step (the mask's block size).
 #[derive(Clone, Copy, Debug)]
@@ -119,7 +119,7 @@ impl<T: Real> Head<T> {
     /// softmax's row function.
     /// `s` is the task's (L × L) scratch for the scores.
     fn probabilities(&self, l: usize, hd: usize, n: usize, s: &mut [T], p: &mut [T]) {
-        product(l, l, hd, s, l, &self.q, hd, 1, &self.kt, l, 1);
+        product(Dst::Write, l, l, hd, s, l, &self.q, hd, 1, &self.kt, l, 1);
         let scale = T::from_f64(1.0 / (hd as f64).sqrt());
         let neg_inf = T::from_f64(f64::NEG_INFINITY);
         for (i, (srow, prow)) in s.chunks_exact_mut(l).zip(p.chunks_exact_mut(l)).enumerate() {
@@ -175,7 +175,7 @@ impl Attention {
             for h in 0..heads {
                 let head = Head::new(&x, b, h, hd);
                 head.probabilities(l, hd, n, &mut s, &mut p);
-                product(l, hd, l, &mut o, hd, &p, l, 1, &head.v, hd, 1);
+                product(Dst::Write, l, hd, l, &mut o, hd, &p, l, 1, &head.v, hd, 1);
                 scatter(&o, ob, h, hd, dim);
             }
         });
@@ -265,8 +265,8 @@ impl AttentionBwd {
                 let base = b * l * dim + h * hd;
                 let g = head_rows(go, base, l, dim, hd);
                 // dP = dO·v_hᵀ, dv = Pᵀ·dO (candle's matmul backward: grad·rhsᵀ, lhsᵀ·grad)
-                product(l, l, hd, &mut dp, l, &g, hd, 1, &head.v, 1, hd);
-                product(l, hd, l, &mut o, hd, &p, 1, l, &g, hd, 1);
+                product(Dst::Write, l, l, hd, &mut dp, l, &g, hd, 1, &head.v, 1, hd);
+                product(Dst::Write, l, hd, l, &mut o, hd, &p, 1, l, &g, hd, 1);
                 scatter(&o, dv, h, hd, dim);
                 // dS = P ⊙ (dP − Σ dP·P) (the fused softmax's backward), through the mask's
                 // add (0 + g) and the scale's affine (g·s + 0)
@@ -277,9 +277,9 @@ impl AttentionBwd {
                     }
                 }
                 // dq = dS·(k_hᵀ)ᵀ, d(k_hᵀ) = q_hᵀ·dS, transposed back into dk
-                product(l, hd, l, &mut o, hd, &dp, l, 1, &head.kt, 1, l);
+                product(Dst::Write, l, hd, l, &mut o, hd, &dp, l, 1, &head.kt, 1, l);
                 scatter(&o, dq, h, hd, dim);
-                product(hd, l, l, &mut dkt, l, &head.q, 1, hd, &dp, l, 1);
+                product(Dst::Write, hd, l, l, &mut dkt, l, &head.q, 1, hd, &dp, l, 1);
                 for (i, row) in dk.chunks_exact_mut(dim).enumerate() {
                     for c in 0..hd {
                         row[h * hd + c] = dkt[c * l + i];

@@ -168,11 +168,22 @@ fn fold8<T: Real>(a: [T; 8]) -> T {
     ((a[0] + a[4]) + (a[2] + a[6])) + ((a[1] + a[5]) + (a[3] + a[7]))
 }
 
-/// dst (m × n, row stride `dst_rs`) = lhs (m × k) · rhs (k × n), strides in elements,
-/// single-threaded: the product candle's matmul computes for these sizes (candle calls
-/// `gemm` with the same flags; `gemm`'s threads split rows and columns, never the sum).
+/// Whether a product overwrites its destination or adds to it. `Add` with k no larger
+/// than `gemm`'s depth block (the rank-r products here) rounds each element once,
+/// fl(dst + Σ), as a separate product and `+=` would.
+#[derive(Clone, Copy, PartialEq)]
+pub(crate) enum Dst {
+    Write,
+    Add,
+}
+
+/// dst (m × n, row stride `dst_rs`) = lhs (m × k) · rhs (k × n), or dst += it
+/// (`into`), strides in elements, single-threaded: the product candle's matmul computes
+/// for these sizes (candle calls `gemm` with the same flags; `gemm`'s threads split rows
+/// and columns, never the sum).
 #[allow(clippy::too_many_arguments)]
 pub(crate) fn product<T: Real>(
+    into: Dst,
     m: usize,
     n: usize,
     k: usize,
@@ -186,35 +197,122 @@ pub(crate) fn product<T: Real>(
     rhs_cs: usize,
 ) {
     // every element addressed lies inside its slice
-    debug_assert!(m == 0 || n == 0 || (m - 1) * dst_rs + n <= dst.len());
-    debug_assert!(m == 0 || k == 0 || (m - 1) * lhs_rs + (k - 1) * lhs_cs < lhs.len());
-    debug_assert!(k == 0 || n == 0 || (k - 1) * rhs_rs + (n - 1) * rhs_cs < rhs.len());
-    // SAFETY: the strides above keep every read and write inside the slices; `dst` is
+    assert!(m == 0 || n == 0 || (m - 1) * dst_rs + n <= dst.len());
+    assert!(m == 0 || k == 0 || (m - 1) * lhs_rs + (k - 1) * lhs_cs < lhs.len());
+    assert!(k == 0 || n == 0 || (k - 1) * rhs_rs + (n - 1) * rhs_cs < rhs.len());
+    // SAFETY: the checks above keep every read and write inside the slices; `dst` is
     // borrowed mutably, so it aliases neither input.
     #[allow(unsafe_code)]
     unsafe {
-        gemm::gemm(
-            m,
-            n,
-            k,
+        gemm_raw(
+            into,
+            (m, n, k),
             dst.as_mut_ptr(),
-            1,
-            dst_rs as isize,
-            false,
-            lhs.as_ptr(),
-            lhs_cs as isize,
-            lhs_rs as isize,
-            rhs.as_ptr(),
-            rhs_cs as isize,
-            rhs_rs as isize,
-            T::zero(),
-            T::one(),
-            false,
-            false,
-            false,
+            dst_rs,
+            (lhs, lhs_rs, lhs_cs),
+            (rhs, rhs_rs, rhs_cs),
             gemm::Parallelism::None,
         )
     }
+}
+
+/// `gemm` with candle's flags; `Dst::Add` reads dst (alpha 1), `Write` never reads it.
+///
+/// # Safety
+/// dst must be valid for writes of every element (m × n, row stride `dst_rs`), and for
+/// reads too with `Dst::Add`; lhs and rhs must hold every element their strides address.
+#[allow(unsafe_code)]
+unsafe fn gemm_raw<T: Real>(
+    into: Dst,
+    (m, n, k): (usize, usize, usize),
+    dst: *mut T,
+    dst_rs: usize,
+    (lhs, lhs_rs, lhs_cs): (&[T], usize, usize),
+    (rhs, rhs_rs, rhs_cs): (&[T], usize, usize),
+    parallelism: gemm::Parallelism,
+) {
+    let (read_dst, alpha) = match into {
+        Dst::Write => (false, T::zero()),
+        Dst::Add => (true, T::one()),
+    };
+    gemm::gemm(
+        m,
+        n,
+        k,
+        dst,
+        1,
+        dst_rs as isize,
+        read_dst,
+        lhs.as_ptr(),
+        lhs_cs as isize,
+        lhs_rs as isize,
+        rhs.as_ptr(),
+        rhs_cs as isize,
+        rhs_rs as isize,
+        alpha,
+        T::one(),
+        false,
+        false,
+        false,
+        parallelism,
+    )
+}
+
+/// What a new product's destination holds before the product is added to it.
+#[derive(Clone, Copy)]
+pub(crate) enum Start<'a, T> {
+    /// Nothing: the product is written and the memory never read.
+    Empty,
+    /// Every row a copy of this one (a bias): dst = rows + lhs·rhs.
+    Rows(&'a [T]),
+}
+
+/// A new row-major (m × n) matrix: lhs (m × k) · rhs (k × n) added to `start`, on
+/// candle's matmul threads (`gemm` splits rows and columns between them, never a sum,
+/// so the thread count cannot change a bit). What candle's matmul computes, without the
+/// zero fill of its destination, and with a bias in the product's own pass rather than
+/// a broadcast add of its own. With `Start::Empty` the values are candle's bit for bit;
+/// with a bias, `gemm` adds each depth block's sum to the bias in turn, so the last bit
+/// can differ from adding the bias after the product.
+/// Operands as (elements, row stride, column stride).
+pub(crate) fn product_new<T: Real>(
+    (m, n, k): (usize, usize, usize),
+    (lhs, lhs_rs, lhs_cs): (&[T], usize, usize),
+    (rhs, rhs_rs, rhs_cs): (&[T], usize, usize),
+    start: Start<'_, T>,
+) -> Vec<T> {
+    let len = m * n;
+    let mut dst: Vec<T> = Vec::with_capacity(len);
+    let into = match start {
+        Start::Rows(row) => {
+            assert_eq!(row.len(), n, "product_new: a start row of {} values for {n} columns", row.len());
+            for _ in 0..m {
+                dst.extend_from_slice(row);
+            }
+            Dst::Add
+        }
+        Start::Empty if k == 0 => {
+            dst.resize(len, T::zero());
+            return dst;
+        }
+        Start::Empty => Dst::Write,
+    };
+    if len == 0 || k == 0 {
+        return dst;
+    }
+    assert!((m - 1) * lhs_rs + (k - 1) * lhs_cs < lhs.len(), "product_new: lhs too short");
+    assert!((k - 1) * rhs_rs + (n - 1) * rhs_cs < rhs.len(), "product_new: rhs too short");
+    let threads = candle_core::utils::get_num_threads();
+    let parallelism = if threads > 1 { gemm::Parallelism::Rayon(threads) } else { gemm::Parallelism::None };
+    // SAFETY: dst has capacity for m·n elements, row stride n; with `Dst::Write` gemm
+    // writes every one of them and reads none, with `Dst::Add` all are initialised
+    // above. The asserts keep the reads of lhs and rhs inside their slices.
+    #[allow(unsafe_code)]
+    unsafe {
+        gemm_raw(into, (m, n, k), dst.as_mut_ptr(), n, (lhs, lhs_rs, lhs_cs), (rhs, rhs_rs, rhs_cs), parallelism);
+        dst.set_len(len);
+    }
+    dst
 }
 
 #[cfg(test)]
@@ -242,6 +340,51 @@ mod exp_tests {
         assert!(exp_f32(f32::NAN).is_nan());
         assert_eq!(exp_f32(89.0), f32::INFINITY);
         assert_eq!(exp_f32(f32::INFINITY), f32::INFINITY);
+    }
+}
+
+#[cfg(test)]
+mod product_tests {
+    use candle_core::{DType, Tensor};
+
+    use super::testing::{on_threads, randn, rel_diff};
+    use super::{product_new, Start};
+
+    fn vec32(t: &Tensor) -> Vec<f32> {
+        t.flatten_all().and_then(|t| t.to_vec1()).expect("to_vec1")
+    }
+
+    /// `product_new` without a start is candle's matmul bit for bit, on 1 and 3 threads,
+    /// with the right operand read transposed in place (a linear layer's Wᵀ) and plain; a
+    /// bias start equals the product plus the bias to rounding; empty sizes give empty or
+    /// zero (k = 0) or bias-only results.
+    #[test]
+    fn product_new_is_candles_product_without_the_zero_fill() {
+        for &(m, n, k) in &[(1280, 768, 768), (37, 65, 129), (1, 7, 3), (5, 1, 300)] {
+            let x = randn(1, &[m, k], DType::F32);
+            let w = randn(2, &[n, k], DType::F32); // (d_out, d_in), read as Wᵀ
+            let b = randn(3, &[n], DType::F32);
+            let want = x.matmul(&w.t().unwrap()).unwrap();
+            let (xv, wv, bv) = (vec32(&x), vec32(&w), vec32(&b));
+            for threads in [1, 3] {
+                let got = on_threads(threads, || product_new((m, n, k), (&xv, k, 1), (&wv, 1, k), Start::Empty));
+                assert_eq!(got, vec32(&want), "({m}, {n}, {k}) on {threads} threads");
+            }
+            let with_bias = product_new((m, n, k), (&xv, k, 1), (&wv, 1, k), Start::Rows(&bv));
+            let with_bias = Tensor::from_vec(with_bias, (m, n), &candle_core::Device::Cpu).unwrap();
+            let d = rel_diff(&with_bias, &want.broadcast_add(&b).unwrap());
+            assert!(d < 1e-6, "({m}, {n}, {k}) with a bias: relative difference {d}");
+            // W itself (k × n rows), read plainly
+            let wk = randn(4, &[k, n], DType::F32);
+            let got = product_new((m, n, k), (&xv, k, 1), (&vec32(&wk), n, 1), Start::Empty);
+            assert_eq!(got, vec32(&x.matmul(&wk).unwrap()), "({m}, {n}, {k}) plain rhs");
+        }
+        assert_eq!(product_new::<f32>((3, 2, 0), (&[], 0, 1), (&[], 2, 1), Start::Empty), vec![0.0; 6]);
+        assert_eq!(
+            product_new::<f32>((2, 2, 0), (&[], 0, 1), (&[], 2, 1), Start::Rows(&[1.0, 2.0])),
+            vec![1.0, 2.0, 1.0, 2.0]
+        );
+        assert!(product_new::<f64>((0, 4, 3), (&[], 3, 1), (&[0.0; 12], 4, 1), Start::Empty).is_empty());
     }
 }
 
