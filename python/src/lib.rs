@@ -98,6 +98,12 @@ impl Policy {
         self.runtime.last_coefficients()
     }
 
+    /// The standardised router input of the last step (what training's batches hold as
+    /// the router input; computed for every policy); None before an episode's first act().
+    fn last_router_input(&self) -> Option<Vec<f32>> {
+        self.runtime.last_router_input()
+    }
+
     /// The policy's sub-module names (the rows of the router coefficients).
     #[getter]
     fn submodules(&self) -> Vec<String> {

@@ -260,6 +260,8 @@ def test_policy_module(tiny_checkpoint):
         assert a.shape == (7,) and a.dtype == np.float32 and np.all(np.isfinite(a))
     assert all(np.array_equal(x, y) for x, y in zip(*runs))
     assert p.last_coefficients() is None  # a pretrained policy has no router
+    r = p.last_router_input()  # computed for every policy: what a router would read
+    assert r.ndim == 1 and r.dtype == np.float32 and np.all(np.isfinite(r))
     with pytest.raises(ValueError, match="uint8"):
         p.act(frames[0][0].astype(np.float32), frames[0][1], np.zeros(7), np.zeros(2))
     with pytest.raises(ValueError, match="joint"):

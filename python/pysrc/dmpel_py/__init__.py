@@ -79,6 +79,11 @@ class Policy:
         c = self._p.last_coefficients()
         return None if c is None else np.asarray(c, dtype=np.float32)
 
+    def last_router_input(self):
+        """The standardised router input of the last step (training's router input; computed for every policy); None before an episode's first act()."""
+        r = self._p.last_router_input()
+        return None if r is None else np.asarray(r, dtype=np.float32)
+
     @property
     def submodules(self):
         return list(self._p.submodules)

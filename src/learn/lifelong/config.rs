@@ -164,8 +164,8 @@ pub struct LifelongConfig {
     #[serde(default, skip_serializing_if = "Option::is_none")]
     #[arg(long, value_enum)]
     pub router_window: Option<RouterWindow>,
-    /// DMPEL: the router's learning rate while a task trains; default: --lr (the
-    /// schedule scales both alike)
+    /// DMPEL: the router's learning rate, while a task trains and in coefficient replay;
+    /// default: --lr (the schedule scales both alike)
     #[serde(default, skip_serializing_if = "Option::is_none")]
     #[arg(long)]
     pub router_lr: Option<f64>,

@@ -16,7 +16,7 @@ use crate::learn::data::{cache_batch, shuffle, Sample, TaskData};
 use crate::learn::policy::SUBMODULES;
 use crate::learn::replay::ReplayBuffer;
 use crate::learn::router::Router;
-use crate::learn::train::Trainer;
+use crate::learn::train::{OptimConfig, Trainer};
 use crate::rng::SplitMix64;
 
 /// The kept router's clean coefficients (no dropout) over the task's training windows:
@@ -100,7 +100,10 @@ fn coefficient_replay(
     }
     let vars: Vec<Var> = router.named_vars().into_iter().map(|(_, v)| v).collect();
     let per_epoch = buffer.len().div_ceil(cfg.batch);
-    let mut trainer = Trainer::new(vars, cfg.optim.clone(), per_epoch * cfg.replay_epochs)?;
+    // the router's own rate: replay starts at (or near) the optimum for the samples the
+    // router just produced, where Adam's first steps are full-size whatever the gradient
+    let optim = OptimConfig { lr: cfg.router_lr.unwrap_or(cfg.optim.lr), ..cfg.optim.clone() };
+    let mut trainer = Trainer::new(vars, optim, per_epoch * cfg.replay_epochs)?;
     let mut order: Vec<usize> = (0..buffer.len()).collect();
     let mut rng = SplitMix64::new(seed ^ 0x0043_5250);
     let mut losses = Vec::new();
@@ -205,4 +208,43 @@ pub fn prune(
     }
     set_experts(meta, &st.policy);
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::learn::lifelong::config::Method;
+    use crate::learn::router::RouterConfig;
+    use candle_core::DType;
+
+    /// Coefficient replay trains the router at the router's rate. On its own samples the
+    /// replay starts at its optimum, and the inputs here are what a grid readout gives on
+    /// a scene the pretraining never saw: 2,249 standardised inputs, 6 σ off centre. At
+    /// the experts' rate (here 1e-2) Adam's first, full-size steps saturated the router;
+    /// at the router's rate (1e-5) its coefficients stay where they were.
+    #[test]
+    fn replay_runs_at_the_router_rate_and_keeps_its_own_coefficients() {
+        let dev = Device::Cpu;
+        let (input, n) = (2249, 256);
+        let router = |seed| Router::new(RouterConfig::new(input, SUBMODULES.len(), 1), seed, DType::F32, &dev).unwrap();
+        let mut rng = SplitMix64::new(7);
+        let r = rng.normal_tensor((n, input), DType::F32, &dev).unwrap().affine(0.6, 6.0).unwrap();
+        let run = |router_lr: Option<f64>| -> f32 {
+            let mut rt = router(3);
+            let before = rt.forward(&r, None).unwrap();
+            let mut buffer = ReplayBuffer::new(SUBMODULES.len(), input);
+            buffer.push_batch(0, &r, &before, 1).unwrap();
+            let mut cfg = LifelongConfig::new(Method::Dmpel);
+            cfg.optim.lr = 1e-2;
+            cfg.router_lr = router_lr;
+            cfg.replay_epochs = 2;
+            coefficient_replay(&mut rt, &buffer, &[1; 6], &cfg, 0, &dev).unwrap();
+            let after = rt.forward(&r, None).unwrap();
+            (after - before).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap()
+        };
+        let at_router_rate = run(Some(1e-5));
+        let at_expert_rate = run(None);
+        assert!(at_router_rate < 0.05, "replay at the router's rate moved a coefficient by {at_router_rate}");
+        assert!(at_expert_rate > 0.5, "the experts' rate should move it (the case this guards): {at_expert_rate}");
+    }
 }
