@@ -122,6 +122,23 @@ fn coefficient_replay(
     Ok(losses)
 }
 
+/// Above this, [`own_drift`] is logged as a warning.
+pub const DRIFT_WARN: f64 = 0.05;
+
+/// max over sub-modules and experts of |saved router's mean coefficient − stored mean
+/// coefficient| on this task's replay samples `new` (stored with group sizes `sizes`):
+/// `routing` is [`routing`]'s row of this task, from the same samples.
+pub fn own_drift(routing: &[Vec<f64>], new: &ReplayBuffer, sizes: &[usize], dev: &Device) -> anyhow::Result<f64> {
+    if new.is_empty() {
+        return Ok(0.0);
+    }
+    let all: Vec<usize> = (0..new.len()).collect();
+    let (_, c) = new.batch_sized(&all, sizes, dev)?;
+    let stored: Vec<f32> = c.mean(0)?.to_vec1()?;
+    let saved = routing.iter().flatten();
+    Ok(saved.zip(&stored).map(|(p, &q)| (p - q as f64).abs()).fold(0.0, f64::max))
+}
+
 /// How the saved router routes each task: its mean clean coefficient per sub-module and
 /// expert on task l's samples of the replay `buffer`, `[l][sub-module][expert]` for l in
 /// `0..tasks` (zeros for a task without samples). Called after coefficient replay and
@@ -246,5 +263,24 @@ mod tests {
         let at_expert_rate = run(None);
         assert!(at_router_rate < 0.05, "replay at the router's rate moved a coefficient by {at_router_rate}");
         assert!(at_expert_rate > 0.5, "the experts' rate should move it (the case this guards): {at_expert_rate}");
+    }
+
+    /// The drift check compares the saved router's means with the stored coefficients'
+    /// means, sub-module by sub-module and expert by expert.
+    #[test]
+    fn own_drift_is_the_largest_difference_of_means() {
+        let dev = Device::Cpu;
+        let mut buffer = ReplayBuffer::new(SUBMODULES.len(), 3);
+        for (i, v) in [0.5f32, 1.5].iter().enumerate() {
+            let c: Vec<f32> = (0..12).map(|j| v + j as f32 * 0.125).collect();
+            buffer.push_sized(0, &[i as f32; 3], &c, &[2; 6]).unwrap();
+        }
+        // stored means per (sub-module, expert): 1.0 + 0.125·(2g + j)
+        let mut routing: Vec<Vec<f64>> =
+            (0..6).map(|g| (0..2).map(|j| 1.0 + 0.125 * (2 * g + j) as f64).collect()).collect();
+        assert!(own_drift(&routing, &buffer, &[2; 6], &dev).unwrap() < 1e-6);
+        routing[4][1] += 0.25;
+        assert!((own_drift(&routing, &buffer, &[2; 6], &dev).unwrap() - 0.25).abs() < 1e-6);
+        assert_eq!(own_drift(&routing, &ReplayBuffer::new(6, 3), &[2; 6], &dev).unwrap(), 0.0);
     }
 }

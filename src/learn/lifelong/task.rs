@@ -161,6 +161,21 @@ pub fn learn_task(
         (replay_bytes, buffer) = dmpel::replay(ctx, &mut st, new, &sizes, slot, seed, &mut ts)?;
         dmpel::prune(ctx, &mut st, meta, new, &sizes, slot, &mut ts)?;
         ts.routing = dmpel::routing(&st, buffer, &ts.pruned, slot + 1, cfg.batch, dev)?;
+        // the router that acts from here on, against the coefficients its replay keeps:
+        // on this task's own samples the two should agree (they did not when replay ran
+        // at the experts' rate on a wide router input)
+        if ts.pruned.is_empty() {
+            let drift = dmpel::own_drift(&ts.routing[slot], new, &sizes, dev)?;
+            log(format!(
+                "  saved router on this task's samples: mean coefficients within {drift:.4} of the stored ones"
+            ));
+            if drift > dmpel::DRIFT_WARN {
+                log(format!(
+                    "  warning: the saved router moved this task's mean coefficients by {drift:.3} (> {})",
+                    dmpel::DRIFT_WARN
+                ));
+            }
+        }
     }
     ts.experts_per_group = st.policy.experts_per_group();
     ts.total = total_params(&st)?;
