@@ -167,9 +167,9 @@ fn forward_real<T: Real>(
     Ok(product_new((m, n, k), (xs, x_rs, x_cs), (ws, w_cs, w_rs), start))
 }
 
-/// grad_x = grad_y · W, (M, d_out)·(d_out, d_in); nothing for W. Also the base part of
-/// the fused LoRA layer's x gradient. f32 and f64 on the CPU through [`grad_x_cpu`]
-/// (candle's product without its zero fill), others through candle's matmul.
+/// grad_x = grad_y · W, (M, d_out)·(d_out, d_in); nothing for W. f32 and f64 on the CPU
+/// through [`grad_x_cpu`] (candle's product without its zero fill, also the base part of
+/// the fused LoRA layer's x gradient), others through candle's matmul.
 pub(crate) fn grad_x(w: &Tensor, grad_res: &Tensor) -> candle_core::Result<Tensor> {
     if !supported(&[w, grad_res]) || grad_res.rank() != 2 {
         return grad_res.matmul(w);

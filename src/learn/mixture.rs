@@ -157,7 +157,7 @@ impl Mixture {
         Ok((T::to_cpu_storage_owned(y), Shape::from((b, t, d_out))))
     }
 
-    /// (dx, da, db) shaped as x, a_mix, b_mix: dx = G·W0 (`base`) plus each sample's
+    /// (dx, da, db) shaped as x, a_mix, b_mix: dx = G·W0 (G = `grad`) plus each sample's
     /// (Gs·B_bᵀ)·A_bᵀ, da_b = x_bᵀ·(Gs·B_bᵀ), db_b = (x_b·A_b)ᵀ·Gs, where Gs = s·G.
     #[allow(clippy::too_many_arguments)]
     fn bwd_cpu<T: Real>(

@@ -122,27 +122,30 @@ fn coefficient_replay(
     Ok(losses)
 }
 
-/// Above this, [`own_drift`] is logged as a warning.
+/// Above this, [`Routing::drift`] of the task just learned is logged as a warning.
 pub const DRIFT_WARN: f64 = 0.05;
 
-/// max over sub-modules and experts of |saved router's mean coefficient − stored mean
-/// coefficient| on this task's replay samples `new` (stored with group sizes `sizes`):
-/// `routing` is [`routing`]'s row of this task, from the same samples.
-pub fn own_drift(routing: &[Vec<f64>], new: &ReplayBuffer, sizes: &[usize], dev: &Device) -> anyhow::Result<f64> {
-    if new.is_empty() {
-        return Ok(0.0);
+/// The saved router's routing of every task so far, and the stored coefficients it
+/// replays, both as mean coefficients `[task][sub-module][expert]` over each task's
+/// replay samples (zeros for a task without samples).
+pub struct Routing {
+    pub saved: Vec<Vec<Vec<f64>>>,
+    pub stored: Vec<Vec<Vec<f64>>>,
+}
+
+impl Routing {
+    /// max over sub-modules and experts of |saved − stored| for task `task`: how far
+    /// the router that acts from here on is from the coefficients replay keeps for it.
+    pub fn drift(&self, task: usize) -> f64 {
+        let (a, b) = (&self.saved[task], &self.stored[task]);
+        a.iter().flatten().zip(b.iter().flatten()).map(|(p, q)| (p - q).abs()).fold(0.0, f64::max)
     }
-    let all: Vec<usize> = (0..new.len()).collect();
-    let (_, c) = new.batch_sized(&all, sizes, dev)?;
-    let stored: Vec<f32> = c.mean(0)?.to_vec1()?;
-    let saved = routing.iter().flatten();
-    Ok(saved.zip(&stored).map(|(p, &q)| (p - q as f64).abs()).fold(0.0, f64::max))
 }
 
 /// How the saved router routes each task: its mean clean coefficient per sub-module and
-/// expert on task l's samples of the replay `buffer`, `[l][sub-module][expert]` for l in
-/// `0..tasks` (zeros for a task without samples). Called after coefficient replay and
-/// this task's pruning (`pruned`, which the buffer's numbering is brought to).
+/// expert on task l's samples of the replay `buffer` for l in `0..tasks`, beside those
+/// samples' stored coefficients. Called after coefficient replay and this task's pruning
+/// (`pruned`, which the buffer's numbering is brought to).
 pub fn routing(
     st: &Loaded,
     mut buffer: ReplayBuffer,
@@ -150,7 +153,7 @@ pub fn routing(
     tasks: usize,
     batch: usize,
     dev: &Device,
-) -> anyhow::Result<Vec<Vec<Vec<f64>>>> {
+) -> anyhow::Result<Routing> {
     for e in pruned {
         buffer.remove_experts(e.group, &e.removed)?;
     }
@@ -162,19 +165,22 @@ pub fn routing(
             v.push(i);
         }
     }
-    per_task
-        .iter()
-        .map(|indices| {
-            let mut a = Activation::new(sizes);
-            for chunk in indices.chunks(batch.max(1)) {
-                let (r, _) = buffer.batch_sized(chunk, sizes, dev)?;
-                for c in router.forward(&r, None)?.to_vec2::<f32>()? {
-                    a.add_coefficients(&c);
-                }
+    let mut out = Routing { saved: Vec::new(), stored: Vec::new() };
+    for indices in &per_task {
+        let (mut saved, mut stored) = (Activation::new(sizes), Activation::new(sizes));
+        for chunk in indices.chunks(batch.max(1)) {
+            let (r, c) = buffer.batch_sized(chunk, sizes, dev)?;
+            for row in router.forward(&r, None)?.to_vec2::<f32>()? {
+                saved.add_coefficients(&row);
             }
-            Ok(a.means())
-        })
-        .collect()
+            for row in c.to_vec2::<f32>()? {
+                stored.add_coefficients(&row);
+            }
+        }
+        out.saved.push(saved.means());
+        out.stored.push(stored.means());
+    }
+    Ok(out)
 }
 
 /// Pruning (METHOD.md §5.5), every `prune_every` tasks when a threshold ξ is set: the
@@ -265,22 +271,21 @@ mod tests {
         assert!(at_expert_rate > 0.5, "the experts' rate should move it (the case this guards): {at_expert_rate}");
     }
 
-    /// The drift check compares the saved router's means with the stored coefficients'
-    /// means, sub-module by sub-module and expert by expert.
+    /// The drift of a task is the largest difference of its saved and stored means,
+    /// sub-module by sub-module and expert by expert.
     #[test]
-    fn own_drift_is_the_largest_difference_of_means() {
-        let dev = Device::Cpu;
-        let mut buffer = ReplayBuffer::new(SUBMODULES.len(), 3);
-        for (i, v) in [0.5f32, 1.5].iter().enumerate() {
-            let c: Vec<f32> = (0..12).map(|j| v + j as f32 * 0.125).collect();
-            buffer.push_sized(0, &[i as f32; 3], &c, &[2; 6]).unwrap();
-        }
-        // stored means per (sub-module, expert): 1.0 + 0.125·(2g + j)
-        let mut routing: Vec<Vec<f64>> =
-            (0..6).map(|g| (0..2).map(|j| 1.0 + 0.125 * (2 * g + j) as f64).collect()).collect();
-        assert!(own_drift(&routing, &buffer, &[2; 6], &dev).unwrap() < 1e-6);
-        routing[4][1] += 0.25;
-        assert!((own_drift(&routing, &buffer, &[2; 6], &dev).unwrap() - 0.25).abs() < 1e-6);
-        assert_eq!(own_drift(&routing, &ReplayBuffer::new(6, 3), &[2; 6], &dev).unwrap(), 0.0);
+    fn drift_is_the_largest_difference_of_means() {
+        let table = |shift: f64| -> Vec<Vec<f64>> {
+            (0..6)
+                .map(|g| {
+                    (0..2)
+                        .map(|j| 1.0 + 0.125 * (2 * g + j) as f64 + if (g, j) == (4, 1) { shift } else { 0.0 })
+                        .collect()
+                })
+                .collect()
+        };
+        let routing = Routing { saved: vec![table(0.0), table(0.25)], stored: vec![table(0.0), table(0.0)] };
+        assert!(routing.drift(0) < 1e-12);
+        assert!((routing.drift(1) - 0.25).abs() < 1e-12);
     }
 }

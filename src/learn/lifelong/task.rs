@@ -160,22 +160,18 @@ pub fn learn_task(
         let buffer;
         (replay_bytes, buffer) = dmpel::replay(ctx, &mut st, new, &sizes, slot, seed, &mut ts)?;
         dmpel::prune(ctx, &mut st, meta, new, &sizes, slot, &mut ts)?;
-        ts.routing = dmpel::routing(&st, buffer, &ts.pruned, slot + 1, cfg.batch, dev)?;
-        // the router that acts from here on, against the coefficients its replay keeps:
-        // on this task's own samples the two should agree (they did not when replay ran
-        // at the experts' rate on a wide router input)
-        if ts.pruned.is_empty() {
-            let drift = dmpel::own_drift(&ts.routing[slot], new, &sizes, dev)?;
+        let routing = dmpel::routing(&st, buffer, &ts.pruned, slot + 1, cfg.batch, dev)?;
+        // the router that acts from here on, against the coefficients replay keeps for
+        // this task (they parted when replay ran at the experts' rate on a wide input)
+        let drift = routing.drift(slot);
+        log(format!("  saved router on this task's samples: mean coefficients within {drift:.4} of the stored ones"));
+        if drift > dmpel::DRIFT_WARN {
             log(format!(
-                "  saved router on this task's samples: mean coefficients within {drift:.4} of the stored ones"
+                "  warning: the saved router moved this task's mean coefficients by {drift:.3} (> {})",
+                dmpel::DRIFT_WARN
             ));
-            if drift > dmpel::DRIFT_WARN {
-                log(format!(
-                    "  warning: the saved router moved this task's mean coefficients by {drift:.3} (> {})",
-                    dmpel::DRIFT_WARN
-                ));
-            }
         }
+        ts.routing = routing.saved;
     }
     ts.experts_per_group = st.policy.experts_per_group();
     ts.total = total_params(&st)?;
