@@ -1,5 +1,6 @@
 //! The GMM action head's loss: negative log-likelihood of the demonstrated action under a
-//! mixture of K diagonal Gaussians, and the inference action (mean of the likeliest mode).
+//! mixture of K diagonal Gaussians, and the inference action (mean of the likeliest mode);
+//! `GmmOut`, the policy head's parameters of every step of a window, with both.
 //!
 //! Raw head outputs: means (B, K, A) → tanh; scales (B, K, A) → std = softplus + min_std
 //! (the policy's `min_std`, 1e-4 by default); logits (B, K) → mixture weights by softmax.
@@ -174,6 +175,49 @@ pub fn choose_action(
         }
     }
     Ok(Tensor::from_vec(out, (b, a), means.device())?.to_dtype(means.dtype())?)
+}
+
+/// The GMM parameters of every step: means and scales (B, T, K, A), logits (B, T, K).
+pub struct GmmOut {
+    pub means: Tensor,
+    pub scales: Tensor,
+    pub logits: Tensor,
+    /// The policy's std floor.
+    pub min_std: f64,
+}
+
+impl GmmOut {
+    /// NLL of every step's action (B, T, A) → (B·T), and the mask (B, T) flattened alike.
+    fn step_nll(&self, actions: &Tensor, mask: &Tensor) -> Result<(Tensor, Tensor)> {
+        let (b, t, k, a) = self.means.dims4()?;
+        let per = gmm_nll(
+            &self.means.reshape((b * t, k, a))?,
+            &self.scales.reshape((b * t, k, a))?,
+            &self.logits.reshape((b * t, k))?,
+            &actions.reshape((b * t, a))?,
+            self.min_std,
+        )?;
+        Ok((per, mask.reshape(b * t)?))
+    }
+
+    /// Masked mean NLL of the actions (B, T, A) over valid steps (mask (B, T)).
+    pub fn nll(&self, actions: &Tensor, mask: &Tensor) -> Result<Tensor> {
+        let (per, m) = self.step_nll(actions, mask)?;
+        Ok(((per * &m)?.sum_all()? / m.sum_all()?.to_scalar::<f32>()?.max(1.0) as f64)?)
+    }
+
+    /// NLL summed over valid steps and the number of valid steps: for held-out evaluation.
+    pub fn nll_sum(&self, actions: &Tensor, mask: &Tensor) -> Result<(f64, f64)> {
+        let (per, m) = self.step_nll(actions, mask)?;
+        Ok(((per * &m)?.sum_all()?.to_scalar::<f32>()? as f64, m.sum_all()?.to_scalar::<f32>()? as f64))
+    }
+
+    /// The action of step `t` of every sample, (B, A), read by `choice` (`rng` draws
+    /// the modes of [`ActionChoice::Sample`]).
+    pub fn action(&self, t: usize, choice: ActionChoice, rng: Option<&mut SplitMix64>) -> Result<Tensor> {
+        let step = |x: &Tensor| x.narrow(1, t, 1)?.squeeze(1);
+        choose_action(&step(&self.means)?, &step(&self.scales)?, &step(&self.logits)?, self.min_std, choice, rng)
+    }
 }
 
 #[cfg(test)]

@@ -28,7 +28,8 @@ use serde::{Deserialize, Serialize};
 use super::attention::BlockCausalAttention;
 use super::film::Film;
 use super::frozen::Lin;
-use super::gmm::{choose_action, gmm_nll, ActionChoice, DEFAULT_MIN_STD, RELEASE_MIN_STD};
+pub use super::gmm::GmmOut;
+use super::gmm::{DEFAULT_MIN_STD, RELEASE_MIN_STD};
 use super::lora::{LoraConfig, LoraLinear};
 use super::normalize::{InputNorm, InputStats};
 use super::tap::TapBlocks;
@@ -281,49 +282,6 @@ impl Inputs {
         parts.push(mean(&self.joint)?);
         parts.push(mean(&self.gripper)?);
         Ok(norm.router(&Tensor::cat(&parts, 1)?)?.detach())
-    }
-}
-
-/// The GMM parameters of every step: means and scales (B, T, K, A), logits (B, T, K).
-pub struct GmmOut {
-    pub means: Tensor,
-    pub scales: Tensor,
-    pub logits: Tensor,
-    /// The policy's std floor.
-    pub min_std: f64,
-}
-
-impl GmmOut {
-    /// NLL of every step's action (B, T, A) → (B·T), and the mask (B, T) flattened alike.
-    fn step_nll(&self, actions: &Tensor, mask: &Tensor) -> Result<(Tensor, Tensor)> {
-        let (b, t, k, a) = self.means.dims4()?;
-        let per = gmm_nll(
-            &self.means.reshape((b * t, k, a))?,
-            &self.scales.reshape((b * t, k, a))?,
-            &self.logits.reshape((b * t, k))?,
-            &actions.reshape((b * t, a))?,
-            self.min_std,
-        )?;
-        Ok((per, mask.reshape(b * t)?))
-    }
-
-    /// Masked mean NLL of the actions (B, T, A) over valid steps (mask (B, T)).
-    pub fn nll(&self, actions: &Tensor, mask: &Tensor) -> Result<Tensor> {
-        let (per, m) = self.step_nll(actions, mask)?;
-        Ok(((per * &m)?.sum_all()? / m.sum_all()?.to_scalar::<f32>()?.max(1.0) as f64)?)
-    }
-
-    /// NLL summed over valid steps and the number of valid steps: for held-out evaluation.
-    pub fn nll_sum(&self, actions: &Tensor, mask: &Tensor) -> Result<(f64, f64)> {
-        let (per, m) = self.step_nll(actions, mask)?;
-        Ok(((per * &m)?.sum_all()?.to_scalar::<f32>()? as f64, m.sum_all()?.to_scalar::<f32>()? as f64))
-    }
-
-    /// The action of step `t` of every sample, (B, A), read by `choice` (`rng` draws
-    /// the modes of [`ActionChoice::Sample`]).
-    pub fn action(&self, t: usize, choice: ActionChoice, rng: Option<&mut SplitMix64>) -> Result<Tensor> {
-        let step = |x: &Tensor| x.narrow(1, t, 1)?.squeeze(1);
-        choose_action(&step(&self.means)?, &step(&self.scales)?, &step(&self.logits)?, self.min_std, choice, rng)
     }
 }
 
