@@ -308,6 +308,38 @@ fn coefficient_replay_keeps_the_router_on_old_tasks() {
     assert!(dw < 0.5 * dn, "replay should pull the router back: drift {dw} with replay, {dn} without");
 }
 
+/// `--router-centre first-task`: the router subtracts the mean of task 0's router inputs
+/// (every window is in task 0's replay buffer at ratio 1, f16-rounded there), keeps that
+/// centre when it grows, and the saved router reproduces the coefficients stored for replay.
+#[test]
+fn a_centred_router_keeps_the_first_tasks_mean_input() {
+    let run = setup().root.join("run-centre");
+    ok(&lifelong("dmpel", &run, &["--replay-ratio", "1", "--router-centre", "first-task"]), "centred");
+    let (m0, l0) = load_lifelong(&run.join("task-00"), &Device::Cpu).expect("load task 0");
+    let centre = m0.router.as_ref().expect("router").centre.clone();
+    assert_eq!(centre.len(), m0.policy.router_input());
+    let b0 = ReplayBuffer::read(run.join("task-00").join("replay.mcap")).expect("replay");
+    let (r, c) = b0.tensors(m0.experts, &Device::Cpu).expect("tensors");
+    let mean: Vec<f32> = r.mean(0).and_then(|m| m.to_vec1()).expect("mean");
+    let off = centre.iter().map(|v| v.abs()).sum::<f32>() / centre.len() as f32;
+    assert!(off > 0.1, "task 0's inputs sit off the pretraining centre here (mean |centre| {off})");
+    assert!(max_diff(&centre, &mean) < 2e-2, "centre vs the mean stored input: {}", max_diff(&centre, &mean));
+    let mut router = l0.router.expect("router");
+    let gap = |router: &dmpel::learn::router::Router| -> f32 {
+        let pred = router.forward(&r, None).expect("router");
+        let d = (pred - &c).and_then(|d| d.abs()).and_then(|d| d.mean_all()).and_then(|d| d.to_scalar());
+        d.expect("gap")
+    };
+    // within f16 storage and what replay at this test's rate moves (the drift guard's 0.05)
+    let centred = gap(&router);
+    assert!(centred < 0.05, "the saved router reproduces its stored coefficients: mean gap {centred}");
+    router.set_centre(Vec::new()).expect("no centre");
+    let uncentred = gap(&router);
+    assert!(uncentred > 4.0 * centred.max(0.01), "without its centre it would not: {uncentred} against {centred}");
+    let (m2, _) = load_lifelong(&run.join("task-02"), &Device::Cpu).expect("load task 2");
+    assert_eq!(m2.router.expect("router").centre, centre, "the grown router keeps the first task's centre");
+}
+
 #[test]
 fn resume_ends_where_an_uninterrupted_run_ends() {
     let st = setup();

@@ -537,7 +537,8 @@ fn mode_mean_takes_likeliest_mode() {
 }
 
 fn tiny_router(dropout: f64) -> Router {
-    let cfg = RouterConfig { input: 4, hidden: 5, groups: 2, experts: 4, top_k: 2, dropout, sizes: vec![] };
+    let cfg =
+        RouterConfig { input: 4, hidden: 5, groups: 2, experts: 4, top_k: 2, dropout, sizes: vec![], centre: vec![] };
     Router::new(cfg, 13, DType::F64, &Device::Cpu).unwrap()
 }
 

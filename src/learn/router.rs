@@ -36,12 +36,25 @@ pub struct RouterConfig {
     /// `experts`. The output is the groups' blocks one after another.
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub sizes: Vec<usize>,
+    /// Subtracted from every input before the first layer (`input` values); empty:
+    /// nothing (the input's own standardisation is the centre).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub centre: Vec<f32>,
 }
 
 impl RouterConfig {
     /// The paper's router: hidden 256, top-3, dropout 0.15.
     pub fn new(input: usize, groups: usize, experts: usize) -> Self {
-        RouterConfig { input, hidden: 256, groups, experts, top_k: 3, dropout: 0.15, sizes: Vec::new() }
+        RouterConfig {
+            input,
+            hidden: 256,
+            groups,
+            experts,
+            top_k: 3,
+            dropout: 0.15,
+            sizes: Vec::new(),
+            centre: Vec::new(),
+        }
     }
 
     /// The library size of every group.
@@ -95,6 +108,8 @@ impl Dense {
 #[derive(Clone, Debug)]
 pub struct Router {
     cfg: RouterConfig,
+    /// `cfg.centre` as (1, input), None when empty.
+    centre: Option<Tensor>,
     l1: Dense, // (hidden, input)
     l2: Dense, // (hidden, hidden)
     l3: Dense, // (M·D, hidden)
@@ -107,7 +122,8 @@ impl Router {
         let l1 = Dense::init(&mut rng, cfg.input, cfg.hidden, dtype, device)?;
         let l2 = Dense::init(&mut rng, cfg.hidden, cfg.hidden, dtype, device)?;
         let l3 = Dense::init(&mut rng, cfg.hidden, cfg.outputs(), dtype, device)?;
-        Ok(Router { cfg, l1, l2, l3 })
+        let centre = centre_tensor(&cfg, dtype, device)?;
+        Ok(Router { cfg, centre, l1, l2, l3 })
     }
 
     /// Loads `l1`, `l2`, `l3` (`weight`, `bias` each) from `vb`.
@@ -115,7 +131,16 @@ impl Router {
         let l1 = Dense::load(vb.pp("l1"), cfg.input, cfg.hidden)?;
         let l2 = Dense::load(vb.pp("l2"), cfg.hidden, cfg.hidden)?;
         let l3 = Dense::load(vb.pp("l3"), cfg.hidden, cfg.outputs())?;
-        Ok(Router { cfg, l1, l2, l3 })
+        let centre = centre_tensor(&cfg, l1.weight.dtype(), l1.weight.device())?;
+        Ok(Router { cfg, centre, l1, l2, l3 })
+    }
+
+    /// Sets the value subtracted from every input (`input` values; empty: none).
+    pub fn set_centre(&mut self, centre: Vec<f32>) -> Result<()> {
+        let cfg = RouterConfig { centre, ..self.cfg.clone() };
+        self.centre = centre_tensor(&cfg, self.l1.weight.dtype(), self.l1.weight.device())?;
+        self.cfg = cfg;
+        Ok(())
     }
 
     pub fn config(&self) -> &RouterConfig {
@@ -132,7 +157,11 @@ impl Router {
 
     /// r (B, input) → 2·sigmoid scores (B, M·D), before top-k and dropout.
     pub fn scores(&self, r: &Tensor) -> Result<Tensor> {
-        let h = gelu(&self.l1.forward(r)?)?; // (B, hidden)
+        let r = match &self.centre {
+            Some(c) => r.broadcast_sub(c)?,
+            None => r.clone(),
+        };
+        let h = gelu(&self.l1.forward(&r)?)?; // (B, hidden)
         let h = gelu(&self.l2.forward(&h)?)?; // (B, hidden)
         let logits = self.l3.forward(&h)?; // (B, M·D)
         Ok((sigmoid(&logits)? * 2.0)?)
@@ -210,6 +239,16 @@ impl Router {
     }
 }
 
+fn centre_tensor(cfg: &RouterConfig, dtype: DType, device: &Device) -> Result<Option<Tensor>> {
+    if cfg.centre.is_empty() {
+        return Ok(None);
+    }
+    if cfg.centre.len() != cfg.input {
+        return Err(shape_err("router centre", format!("{} values for {} inputs", cfg.centre.len(), cfg.input)));
+    }
+    Ok(Some(Tensor::from_vec(cfg.centre.clone(), (1, cfg.input), device)?.to_dtype(dtype)?))
+}
+
 /// Keep the k largest values of each group of D = cols/M columns (ties to the lower
 /// index), zero the rest. s (B, M·D) → (B, M·D). The mask is a constant, so the kept
 /// values carry their gradient.
@@ -268,4 +307,39 @@ pub fn pad_coefficients(old: &Tensor, groups: usize, d_new: usize) -> Result<Ten
     let o = old.reshape((b, groups, d_old))?;
     let z = Tensor::zeros((b, groups, d_new - d_old), old.dtype(), old.device())?;
     Ok(Tensor::cat(&[&o, &z], 2)?.reshape((b, groups * d_new))?)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A centred router scores r as the same weights score r − centre, keeps its centre
+    /// through growth and pruning, and carries it in its configuration (what a checkpoint
+    /// saves and the runtime loads).
+    #[test]
+    fn centre_is_subtracted_before_the_first_layer() -> Result<()> {
+        let dev = Device::Cpu;
+        let cfg = RouterConfig::new(3, 2, 2);
+        let mut r = Router::new(cfg, 7, DType::F32, &dev)?;
+        let x = Tensor::from_vec(vec![5.0f32, -2.0, 9.0, 6.5, -1.0, 8.0], (2, 3), &dev)?;
+        let centre = vec![6.0f32, -1.5, 8.5];
+        let shifted = x.broadcast_sub(&Tensor::from_vec(centre.clone(), (1, 3), &dev)?)?;
+        let plain = r.scores(&shifted)?.to_vec2::<f32>()?;
+        r.set_centre(centre.clone())?;
+        assert_eq!(r.scores(&x)?.to_vec2::<f32>()?, plain);
+        assert_ne!(r.scores(&shifted)?.to_vec2::<f32>()?, plain, "the centre changes the scores");
+        r.grow()?;
+        r.prune(0, &[1])?;
+        assert_eq!(r.config().centre, centre);
+        let json = serde_json::to_string(r.config()).map_err(|e| shape_err("json", e.to_string()))?;
+        let back: RouterConfig = serde_json::from_str(&json).map_err(|e| shape_err("json", e.to_string()))?;
+        assert_eq!(back.centre, centre);
+        let vars: std::collections::HashMap<String, Tensor> =
+            r.named_vars().into_iter().map(|(k, v)| (k, v.as_tensor().clone())).collect();
+        let loaded = Router::load(VarBuilder::from_tensors(vars, DType::F32, &dev), back)?;
+        assert_eq!(loaded.scores(&x)?.to_vec2::<f32>()?, r.scores(&x)?.to_vec2::<f32>()?);
+        // a centre of the wrong width is refused
+        assert!(r.set_centre(vec![0.0; 2]).is_err());
+        Ok(())
+    }
 }

@@ -48,6 +48,21 @@ pub enum RouterGrowth {
     Rebuild,
 }
 
+/// Where DMPEL's router input is centred. Both read the input standardised with the
+/// pretraining set's statistics (the policy's `InputNorm`); the choice is what the router
+/// subtracts from it before its first layer.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "kebab-case")]
+pub enum RouterCentre {
+    /// Nothing: the pretraining set's mean is the centre (the runs before this option).
+    #[default]
+    Pretraining,
+    /// The mean router input over the training windows of the task the router is built
+    /// at (the first task; every task under `--router-growth rebuild`), recorded in the
+    /// router's configuration so that replay and the runtime subtract the same.
+    FirstTask,
+}
+
 /// The closed-loop evaluator: `tools/dmpel-sim eval` (pipelines/RUNS.md).
 #[derive(Clone, Debug, Serialize, Deserialize)]
 pub struct EvalConfig {
@@ -103,6 +118,10 @@ pub struct LifelongConfig {
     pub router_growth: RouterGrowth,
     #[arg(long, default_value_t = LifelongConfig::DEFAULT_ROUTER_DROPOUT)]
     pub router_dropout: f64,
+    /// DMPEL: what the router subtracts from its (standardised) input
+    #[serde(default)]
+    #[arg(long, value_enum, default_value_t = LifelongConfig::DEFAULT_ROUTER_CENTRE)]
+    pub router_centre: RouterCentre,
     /// Fraction of the task's training windows whose (r, c) pair, under the kept router, is stored for coefficient replay
     #[arg(long, default_value_t = LifelongConfig::DEFAULT_REPLAY_RATIO)]
     pub replay_ratio: f64,
@@ -180,6 +199,7 @@ impl LifelongConfig {
     pub const DEFAULT_TOP_K: usize = 3;
     pub const DEFAULT_ROUTER_GROWTH: RouterGrowth = RouterGrowth::Grow;
     pub const DEFAULT_ROUTER_DROPOUT: f64 = 0.15;
+    pub const DEFAULT_ROUTER_CENTRE: RouterCentre = RouterCentre::Pretraining;
     pub const DEFAULT_REPLAY_RATIO: f64 = 0.05;
     pub const DEFAULT_REPLAY_EPOCHS: usize = 10;
     pub const DEFAULT_PRUNE_EVERY: usize = 1;
@@ -205,6 +225,7 @@ impl LifelongConfig {
             top_k: Self::DEFAULT_TOP_K,
             router_growth: Self::DEFAULT_ROUTER_GROWTH,
             router_dropout: Self::DEFAULT_ROUTER_DROPOUT,
+            router_centre: Self::DEFAULT_ROUTER_CENTRE,
             replay_ratio: Self::DEFAULT_REPLAY_RATIO,
             replay_epochs: Self::DEFAULT_REPLAY_EPOCHS,
             prune_threshold: None,

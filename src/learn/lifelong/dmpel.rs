@@ -7,7 +7,7 @@ use anyhow::Context;
 use candle_core::{Device, Var};
 
 use super::activation::Activation;
-use super::config::LifelongConfig;
+use super::config::{LifelongConfig, RouterCentre};
 use super::experts::set_experts;
 use super::rundir::{prune_events, read_replay, read_state, PruneEvent, TaskState};
 use super::Ctx;
@@ -18,6 +18,38 @@ use crate::learn::replay::ReplayBuffer;
 use crate::learn::router::Router;
 use crate::learn::train::{OptimConfig, Trainer};
 use crate::rng::SplitMix64;
+
+/// `--router-centre first-task`: a router without a centre (just built) subtracts the
+/// mean of its input over the task's training windows from then on. Returns the mean
+/// absolute value of that centre (in the pretraining set's standard deviations), or None
+/// when nothing was set.
+pub fn centre_router(
+    cfg: &LifelongConfig,
+    st: &mut Loaded,
+    train: &[Sample],
+    refs: &[&TaskData],
+    slots: &[usize],
+    dev: &Device,
+) -> anyhow::Result<Option<f64>> {
+    let built = st.router.as_ref().is_some_and(|r| r.config().centre.is_empty());
+    if cfg.router_centre != RouterCentre::FirstTask || !built || train.is_empty() {
+        return Ok(None);
+    }
+    let mut sum = vec![0f64; st.policy.cfg.router_input()];
+    for chunk in train.chunks(cfg.batch) {
+        let b = cache_batch(refs, chunk, slots, &st.policy.cfg, dev)?;
+        for row in b.router_input.to_dtype(candle_core::DType::F32)?.to_vec2::<f32>()? {
+            for (s, v) in sum.iter_mut().zip(row) {
+                *s += v as f64;
+            }
+        }
+    }
+    let n = train.len() as f64;
+    let centre: Vec<f32> = sum.iter().map(|s| (s / n) as f32).collect();
+    let offset = centre.iter().map(|c| c.abs() as f64).sum::<f64>() / centre.len().max(1) as f64;
+    st.router.as_mut().context("router")?.set_centre(centre)?;
+    Ok(Some(offset))
+}
 
 /// The kept router's clean coefficients (no dropout) over the task's training windows:
 /// each window's into `activation`, a `replay_ratio` share of (input, coefficients)

@@ -43,7 +43,7 @@ use std::time::Instant;
 use anyhow::Context;
 use candle_core::{DType, Device};
 
-pub use config::{EvalConfig, LifelongConfig, Method, RouterGrowth, Selection};
+pub use config::{EvalConfig, LifelongConfig, Method, RouterCentre, RouterGrowth, Selection};
 pub use rundir::{PruneEvent, RunFile, TaskState, RUN_FORMAT};
 
 use crate::learn::checkpoint::{load_lifelong, load_pretrained, PolicyMeta, LIFELONG_FORMAT};

@@ -64,6 +64,9 @@ pub fn learn_task(
     let refs: Vec<&TaskData> = all.iter().collect();
     let slots: Vec<usize> = (0..all.len()).collect();
     let (mut train, held) = split_samples(cfg, slot, task);
+    if let Some(offset) = dmpel::centre_router(cfg, &mut st, &train, &refs, &slots, dev)? {
+        log(format!("  router input centred on this task's {} windows (mean |centre| {offset:.2})", train.len()));
+    }
     let memory = if method == Method::Er { baselines::er_memory(cfg, all, slot) } else { Vec::new() };
     // 2b. IsCiL: the new skill's prototypes (frozen embeddings: known before training)
     let storage = if method == Method::Iscil {
