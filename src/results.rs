@@ -47,6 +47,10 @@ pub struct Results {
     /// Episodes per task behind every `matrix` entry; present exactly when `matrix` is.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub report_episodes: Option<u32>,
+    /// `failures[l][K]`: the failed report episodes behind `matrix[l][K]` by how they
+    /// ended (null where the evaluator did not say); absent when no failed episode says.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub failures: Option<Vec<Vec<Option<Failures>>>>,
     pub params: Params,
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub submodules: Option<Vec<String>>,
@@ -287,6 +291,73 @@ pub struct EvalEpisode {
     pub init_state: u32,
     pub success: bool,
     pub steps: u32,
+    /// How a failed episode ended (the evaluator's privileged view; pick-and-place goals
+    /// of evaluators that record it).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub failure: Option<Failure>,
+}
+
+/// How a failed episode ended (`pipelines/RUNS.md`, `tools/sim/dmpel_sim/outcome.py`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Failure {
+    /// The goal object never rose 3 cm: the grasp failed or never happened.
+    NotLifted,
+    /// It rose, and is back down at the end.
+    Dropped,
+    /// It rose and is still up at the end.
+    Held,
+    /// A class this reader does not know (kept as a count, not refused).
+    #[serde(other)]
+    Other,
+}
+
+/// The failed report episodes of one success-matrix entry, by how they ended.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+pub struct Failures {
+    pub not_lifted: u32,
+    pub dropped: u32,
+    pub held: u32,
+    #[serde(default, skip_serializing_if = "is_zero")]
+    pub other: u32,
+}
+
+fn is_zero(n: &u32) -> bool {
+    *n == 0
+}
+
+impl Failures {
+    /// "2 not lifted, 1 dropped" (classes with a count only; "none" without any).
+    pub fn describe(&self) -> String {
+        let parts: Vec<String> =
+            [(self.not_lifted, "not lifted"), (self.dropped, "dropped"), (self.held, "held"), (self.other, "other")]
+                .iter()
+                .filter(|(n, _)| *n > 0)
+                .map(|(n, what)| format!("{n} {what}"))
+                .collect();
+        if parts.is_empty() {
+            "none".into()
+        } else {
+            parts.join(", ")
+        }
+    }
+}
+
+impl EvalTask {
+    /// The failed episodes by class; None when a failed episode has no class (an evaluator
+    /// that does not record outcomes).
+    pub fn failures(&self) -> Option<Failures> {
+        let mut f = Failures::default();
+        for e in self.episodes.iter().filter(|e| !e.success) {
+            match e.failure? {
+                Failure::NotLifted => f.not_lifted += 1,
+                Failure::Dropped => f.dropped += 1,
+                Failure::Held => f.held += 1,
+                Failure::Other => f.other += 1,
+            }
+        }
+        Some(f)
+    }
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -336,6 +407,11 @@ impl EvalReport {
     /// The success rates, in the order of `tasks`.
     pub fn rates(&self) -> Vec<f64> {
         self.tasks.iter().map(|t| t.success_rate).collect()
+    }
+
+    /// Every task's failures by class ([`EvalTask::failures`]), in the order of `tasks`.
+    pub fn failures(&self) -> Vec<Option<Failures>> {
+        self.tasks.iter().map(EvalTask::failures).collect()
     }
 
     /// The recorded episode as a `results.json` trajectory: the task's position is the
@@ -429,6 +505,29 @@ mod tests {
         assert_eq!(r.tasks[0].episodes.len(), 2);
         let t = r.trajectory().unwrap();
         assert_eq!((t.task, t.task_id, t.init_state, t.coefficients), (0, Some(2), 25, vec![vec![0.5, 1.0]]));
+    }
+
+    #[test]
+    fn failed_episodes_are_counted_by_how_they_ended_and_unknown_classes_are_kept() {
+        // the fixture's failed episode has no class: an evaluator that does not record outcomes
+        let r = parse_eval(Path::new("e.json"), REPORT, &[(2, 0), (0, 1)], Split::Report).unwrap();
+        assert_eq!(r.failures(), [None, Some(Failures::default())]);
+        let episodes = r#"[{"init_state": 25, "success": false, "steps": 280, "lift_m": 0.004, "failure": "not-lifted"},
+            {"init_state": 26, "success": false, "steps": 280, "failure": "dropped"},
+            {"init_state": 27, "success": false, "steps": 280, "failure": "held"},
+            {"init_state": 28, "success": false, "steps": 280, "failure": "stuck-in-drawer"},
+            {"init_state": 29, "success": false, "steps": 280, "failure": "not-lifted"},
+            {"init_state": 30, "success": true, "steps": 99, "lift_m": 0.2}]"#;
+        let text = REPORT.replacen(
+            r#"[{"init_state": 25, "success": true, "steps": 10}, {"init_state": 26, "success": false, "steps": 280}]"#,
+            episodes,
+            1,
+        );
+        let r = parse_eval(Path::new("e.json"), &text, &[(2, 0), (0, 1)], Split::Report).unwrap();
+        let f = r.failures()[0].unwrap();
+        assert_eq!(f, Failures { not_lifted: 2, dropped: 1, held: 1, other: 1 });
+        assert_eq!(f.describe(), "2 not lifted, 1 dropped, 1 held, 1 other");
+        assert_eq!(Failures::default().describe(), "none");
     }
 
     #[test]

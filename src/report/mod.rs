@@ -25,6 +25,7 @@ pub use results::{load_run, Params, Results, Run, Seconds, Selection, SelectionS
 
 use crate::learn::method::Method;
 use crate::metrics::Metrics;
+use crate::results::Failures;
 
 use plots::{human_bytes, human_seconds};
 
@@ -257,8 +258,19 @@ fn run_section(md: &mut String, files: &mut Vec<(PathBuf, String)>, index: usize
     let last = r.matrix.last().map(Vec::as_slice).unwrap_or(&[]);
     let nll = sel.nll.as_deref();
     let nll_head = if nll.is_some() { " held-out NLL at e* |" } else { "" };
-    let _ = writeln!(md, "| K | task id | task | e* (epoch) |{nll_head} S(K,K) | S(last,K) | trainable params |");
-    let _ = writeln!(md, "|---|---|---|---|{}---|---|---|", if nll.is_some() { "---|" } else { "" });
+    // how the last row's failed report episodes ended, where the evaluator said
+    let last_failures: Option<&Vec<Option<Failures>>> = r.failures.as_ref().and_then(|f| f.last());
+    let fail_head = if last_failures.is_some() { " failed at S(last,K) |" } else { "" };
+    let _ = writeln!(
+        md,
+        "| K | task id | task | e* (epoch) |{nll_head} S(K,K) | S(last,K) |{fail_head} trainable params |"
+    );
+    let _ = writeln!(
+        md,
+        "|---|---|---|---|{}---|---|{}---|",
+        if nll.is_some() { "---|" } else { "" },
+        if last_failures.is_some() { "---|" } else { "" }
+    );
     let rows = if run.is_multitask() { r.tasks.len() } else { run.finished };
     for k in 0..rows {
         let chosen = if run.is_multitask() { None } else { sel.chosen.get(k) };
@@ -271,9 +283,13 @@ fn run_section(md: &mut String, files: &mut Vec<(PathBuf, String)>, index: usize
             }
             None => String::new(),
         };
+        let fail_cell = match last_failures {
+            Some(row) => format!(" {} |", row.get(k).copied().flatten().map_or("—".into(), |f| f.describe())),
+            None => String::new(),
+        };
         let _ = writeln!(
             md,
-            "| {k} | {} | {} | {e_star} |{nll_cell} {} | {} | {} |",
+            "| {k} | {} | {} | {e_star} |{nll_cell} {} | {} |{fail_cell} {} |",
             r.task_ids.get(k).map_or("—".into(), u32::to_string),
             r.tasks.get(k).map_or("—".into(), |t| cell_text(t)),
             s_kk.map_or("—".into(), |v| format!("{v:.3}")),

@@ -142,6 +142,27 @@ fn check(r: &Results) -> Checked<usize> {
         _ => {}
     }
 
+    if let Some(failures) = &r.failures {
+        if failures.len() != r.matrix.len() {
+            return bad("failures", format!("{} rows, `matrix` has {}", failures.len(), r.matrix.len()));
+        }
+        for (l, (row, rates)) in failures.iter().zip(&r.matrix).enumerate() {
+            if row.len() != rates.len() {
+                return bad(
+                    format!("failures[{l}]"),
+                    format!("{} entries, `matrix[{l}]` has {}", row.len(), rates.len()),
+                );
+            }
+            let episodes = r.report_episodes.unwrap_or(0);
+            for (k, f) in row.iter().enumerate() {
+                let n = f.map_or(0, |f| f.not_lifted + f.dropped + f.held + f.other);
+                if n > episodes {
+                    return bad(format!("failures[{l}][{k}]"), format!("{n} failed episodes of {episodes}"));
+                }
+            }
+        }
+    }
+
     check_selection(&r.selection, if multitask { None } else { Some(finished) })?;
 
     count("params.trainable", r.params.trainable.len(), finished)?;

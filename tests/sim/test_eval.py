@@ -93,6 +93,8 @@ def test_expert_succeeds_through_cli(expert_cli):
     # the expert solves libero_object from its fixed states (README: 400/400)
     assert task["success_rate"] == 1.0
     assert all(0 < e["steps"] < 280 for e in task["episodes"])
+    # the outcome: the object was lifted and ended in the basket; a success has no failure class
+    assert all(e["lift_m"] > 0.03 and e["to_target_m"] < 0.1 and "failure" not in e for e in task["episodes"])
     assert "coefficients" not in rep  # no router, nothing asked
 
 
@@ -112,6 +114,8 @@ def test_zero_policy_fails(tmp_path):
     (task,) = rep["tasks"]
     assert task["success_rate"] == 0.0
     assert [(e["init_state"], e["success"], e["steps"]) for e in task["episodes"]] == [(0, False, 25), (1, False, 25)]
+    # a policy that does not move never lifts the object
+    assert all(e["failure"] == "not-lifted" and e["lift_m"] < 0.03 for e in task["episodes"])
     assert json.loads((tmp_path / "z.json").read_text()) == rep
 
 
@@ -352,6 +356,22 @@ def test_openloop_against_the_module(generated, tiny_checkpoint, tmp_path):
         if v > 1e-12:
             assert abs(q - (1 - m / v)) < 1e-9 and abs(s - sd / np.sqrt(v)) < 1e-9
     assert abs(rep["gripper_sign"] - (np.sign(pred[:, -1]) == np.sign(acts[:, -1])).mean()) < 1e-12
+    g = rep["gripper_timing"]
+    assert g["near_switch"] + g["elsewhere"] == int((np.sign(pred[:, -1]) != np.sign(acts[:, -1])).sum())
+
+
+def test_gripper_timing_splits_the_wrong_sign_steps():
+    """A grasp 2 steps late counts near the switch, an opening mid-carry elsewhere; each demo switch is
+    matched to the policy's nearest switch in the same direction; a switch the policy never makes has no lag."""
+    from dmpel_sim.openloop import gripper_timing
+
+    true = np.array([-1.0] * 10 + [1.0] * 20 + [-1.0] * 5)
+    pred = np.array([-1.0] * 12 + [1.0] * 8 + [-1.0] * 2 + [1.0] * 8 + [-1.0] * 5)
+    flat = np.array([-1.0] * 8 + [1.0] * 4)  # a second demo: closes at 8, the policy never does
+    g = gripper_timing(np.concatenate([pred, -np.ones(12)]), np.concatenate([true, flat]), [35, 12])
+    assert (g["near_switch"], g["elsewhere"]) == (2 + 4, 2)
+    assert g["demo_switches"] == 3 and g["lags"] == [2, 0, None]
+    assert g["mean_lag"] == 1.0 and g["mean_abs_lag"] == 1.0
 
 
 @needs_runtime

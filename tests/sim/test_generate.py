@@ -198,6 +198,29 @@ def test_action_noise_is_executed_recorded_and_seeded(task_info):
     np.testing.assert_array_equal(noisy["actions"][0, 3:], clean["actions"][0, 3:])
 
 
+def test_tail_steps_record_the_open_gripper_after_success(task_info):
+    """--tail-steps: the demo is the tailless one plus up to N more recorded steps (the same
+    prefix), the tail's gripper commands are open, and the longer demo still replays to success."""
+    from dmpel_sim import env as E
+    from dmpel_sim.rollout import replay_actions, run_expert, sample_fresh_state
+
+    env, _, _ = E.make_env(task_info, cameras=False)
+    text = open(task_info.bddl_path, encoding="utf-8").read()
+    try:
+        s = sample_fresh_state(env, 1234)
+        short = run_expert(env, text, s, action_noise=0.3, seed=5)
+        long = run_expert(env, text, s, action_noise=0.3, seed=5, tail_steps=10)
+        assert short["success"] and long["success"]
+        E.reset_env(env)
+        assert replay_actions(env, long["init_state"], long["actions"]), "the tailed demo replays to success"
+    finally:
+        env.close()
+    n = len(short["actions"])
+    assert n < len(long["actions"]) <= n + 10
+    np.testing.assert_array_equal(long["actions"][:n], short["actions"])
+    assert np.all(long["actions"][n:, -1] < 0), "the gripper stays open after the release"
+
+
 def _dmpel_data():
     for p in (ROOT / "target" / "release" / "dmpel-data", ROOT / "target" / "debug" / "dmpel-data"):
         if p.is_file() and shutil.os.access(p, shutil.os.X_OK):

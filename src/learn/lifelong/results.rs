@@ -11,7 +11,7 @@ use super::rundir::{task_dir, write_atomic, TaskState};
 use super::Ctx;
 use crate::learn::data::{Manifest, TaskData};
 use crate::learn::policy::SUBMODULES;
-use crate::results::{self, EvalReport, Params, Results, Seconds, SelectionSource};
+use crate::results::{self, EvalReport, Failures, Params, Results, Seconds, SelectionSource};
 
 /// Gathers every finished task's records into `results.json` (pipelines/RUNS.md).
 pub fn write_results(ctx: &Ctx, all: &[TaskData], manifest: &Manifest) -> anyhow::Result<PathBuf> {
@@ -83,6 +83,10 @@ fn build_results(
         },
     };
     let matrix: Vec<Vec<f64>> = reports.iter().map(EvalReport::rates).collect();
+    let failures: Vec<Vec<_>> = reports.iter().map(EvalReport::failures).collect();
+    // present once a failed report episode says how it ended
+    let classified = |f: &Option<Failures>| f.is_some_and(|f| f != Failures::default());
+    let failures = failures.iter().flatten().any(classified).then_some(failures);
     let report_episodes = match (&cfg.eval, matrix.is_empty()) {
         (Some(eval), false) => Some(u32::try_from(eval.report_episodes)?),
         _ => None,
@@ -110,6 +114,7 @@ fn build_results(
         selection,
         matrix,
         report_episodes,
+        failures,
         params: Params { trainable: u64s(|s| s.trainable), total: states.last().map_or(0, |s| s.total as u64) },
         submodules: cfg.method.uses_experts().then(|| SUBMODULES.iter().map(|s| s.to_string()).collect()),
         experts,
@@ -274,6 +279,48 @@ mod tests {
         assert!((m.fwt.unwrap() - 0.55).abs() < 1e-12, "{m:?}");
         assert!((m.nbt.unwrap() - 0.125).abs() < 1e-12, "{m:?}");
         assert!((m.final_sr - 0.5).abs() < 1e-12, "{m:?}");
+    }
+
+    #[test]
+    fn failed_episodes_by_class_reach_results_and_the_report() {
+        use crate::results::{EvalEpisode, Failure};
+        let cfg = closed_loop_config();
+        let states = [state(0, [0.2, 0.6], 2), state(1, [0.4, 0.4], 1)];
+        let ep = |init_state, failure: Option<Failure>| EvalEpisode {
+            init_state,
+            success: failure.is_none(),
+            steps: if failure.is_none() { 100 } else { 280 },
+            failure,
+        };
+        let mut reports = [report(0, &[0.5]), report(1, &[0.25, 0.75])];
+        reports[1].tasks[0].episodes = vec![
+            ep(25, Some(Failure::NotLifted)),
+            ep(26, Some(Failure::NotLifted)),
+            ep(27, Some(Failure::Held)),
+            ep(28, None),
+        ];
+        reports[1].tasks[1].episodes = vec![ep(25, None), ep(26, Some(Failure::Dropped)), ep(27, None), ep(28, None)];
+        let res = build_results(&cfg, &manifest(), &states, &reports).unwrap();
+        let f = |not_lifted, dropped, held| Some(Failures { not_lifted, dropped, held, other: 0 });
+        // the first report's task has no episodes listed: nothing failed there
+        assert_eq!(res.failures, Some(vec![vec![f(0, 0, 0)], vec![f(2, 0, 1), f(0, 1, 0)]]));
+        let dir = tempfile::tempdir().unwrap();
+        std::fs::write(dir.path().join("results.json"), serde_json::to_string(&res).unwrap()).unwrap();
+        let run = crate::report::load_run(dir.path()).unwrap();
+        let (md, _) = crate::report::render(std::slice::from_ref(&run), None);
+        assert!(md.contains("failed at S(last,K)"), "{md}");
+        assert!(md.contains("| 2 not lifted, 1 held |") && md.contains("| 1 dropped |"), "{md}");
+
+        // more failures than report episodes is refused, naming the entry
+        let mut bad = res.clone();
+        bad.failures.as_mut().unwrap()[1][0] = f(3, 1, 1);
+        std::fs::write(dir.path().join("results.json"), serde_json::to_string(&bad).unwrap()).unwrap();
+        let msg = crate::report::load_run(dir.path()).unwrap_err().to_string();
+        assert!(msg.contains("failures[1][0]: 5 failed episodes of 4"), "{msg}");
+
+        // an evaluator that does not classify: no `failures`
+        let res = build_results(&cfg, &manifest(), &states, &[report(0, &[0.5]), report(1, &[0.25, 0.75])]).unwrap();
+        assert_eq!(res.failures, None);
     }
 
     #[test]

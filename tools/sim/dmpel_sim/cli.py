@@ -54,6 +54,9 @@ def build_parser():
     p.add_argument("--action-noise", type=float, default=0.0, metavar="STD",
                    help="std of independent Gaussian noise added to the expert's position action at every "
                         "step, executed and recorded (the expert corrects it; default 0: none)")
+    p.add_argument("--tail-steps", type=int, default=0, metavar="N",
+                   help="after success, record up to N more steps of the expert's release and retreat "
+                        "(the gripper open after letting go; default 0: stop a few steps into the release)")
     _add_render(p, "the demos' cameras draw")
     p.add_argument("--compress", type=int, default=None, metavar="LEVEL",
                    help="gzip level for datasets (default: none, like LIBERO)")
@@ -254,7 +257,7 @@ def cmd_generate(args):
         raise SimError(f"--max-attempts must be at least 1 (got {args.max_attempts})")
     generate(args.suite, args.tasks, args.demos, args.out, seed=args.seed, workers=args.workers,
              max_attempts=args.max_attempts, compression=args.compress, render_meshes=args.render_meshes,
-             action_noise=args.action_noise)
+             action_noise=args.action_noise, tail_steps=args.tail_steps)
     return 0
 
 

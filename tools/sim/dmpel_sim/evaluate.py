@@ -37,6 +37,7 @@ import numpy as np
 from . import env as E
 from .errors import SimError
 from .expert import SETTLE_STEPS
+from .outcome import FAILURES, Outcome
 from .render_meshes import RenderMeshes, render_record
 
 STEP_LIMITS = {
@@ -47,6 +48,9 @@ STEP_LIMITS = {
     "libero_90": 400,
 }
 SPLITS = {"selection": 0, "report": 25}
+# per episode in the report; those after `steps` come from outcome.py (`failure` on failed ones)
+EPISODE_FIELDS = ("init_state", "success", "steps", "lift_m", "end_lift_m", "to_target_m", "closes",
+                  "first_close_step", "first_close_offset_m", "failure")
 SPLIT_SIZE = 25
 NOOP = np.array([0, 0, 0, 0, 0, 0, -1.0])
 VIDEO_FPS = 20  # the control frequency
@@ -191,6 +195,11 @@ def _task_data(task):
     return _TASK_DATA[key]
 
 
+def _bddl_text(task):
+    with open(task.bddl_path, "r", encoding="utf-8") as fh:
+        return fh.read()
+
+
 def _action(a, step):
     a = np.asarray(a, dtype=np.float64).reshape(-1)
     if a.shape != (7,):
@@ -220,6 +229,7 @@ def run_episode(job):
             E.set_cameras(env, want_images)  # render only the observation the policy starts from
         obs, _, _, _ = env.step(NOOP)
 
+    outcome = Outcome.of(env, _bddl_text(task))
     where = f"{job['suite']}[{job['task']}] init state {job['init_state']}"
     try:
         policy.begin(env, task, instruction, job["slot"])
@@ -244,6 +254,8 @@ def run_episode(job):
             if c is not None:
                 coeffs.append([float(x) for x in np.asarray(c, dtype=np.float64).reshape(-1)])
         obs, _, _, _ = env.step(a)
+        if outcome is not None:
+            outcome.step(a)
         steps = t + 1
         if frames is not None:
             frames.append(obs["agentview_image"].copy())
@@ -252,7 +264,8 @@ def run_episode(job):
             break
     E.set_cameras(env, False)
     out = {"task": job["task"], "init_state": job["init_state"], "success": bool(success), "steps": steps,
-           "seconds": time.time() - t0, "instruction": instruction, "name": task.name}
+           "seconds": time.time() - t0, "instruction": instruction, "name": task.name,
+           **(outcome.record(success) if outcome is not None else {})}
     if job["video"]:
         out["video"] = write_video(job["video"], frames)
     if coeffs is not None:
@@ -437,13 +450,15 @@ def evaluate(suite, task_ids, split, episodes, policy_spec, policy_label, out, s
         succ = [r["success"] for r in rs]
         entry = {"task_id": tid, "slot": slot, "name": rs[0]["name"], "instruction": rs[0]["instruction"],
                  "success_rate": float(np.mean(succ)),
-                 "episodes": [{"init_state": r["init_state"], "success": r["success"], "steps": r["steps"]}
-                              for r in rs]}
+                 "episodes": [{k: r[k] for k in EPISODE_FIELDS if k in r} for r in rs]}
         if video_dir:
             entry["video"] = rs[0].get("video")
         report["tasks"].append(entry)
+        failures = [r.get("failure") for r in rs if not r["success"]]
+        why = ", ".join(f"{failures.count(c)} {c}" for c in FAILURES if c in failures)
         _log(f"{suite}[{tid}] slot {slot} {rs[0]['name']}: {sum(succ)}/{len(succ)} "
-             f"({100.0 * np.mean(succ):.0f}%), mean {np.mean([r['steps'] for r in rs]):.0f} steps")
+             f"({100.0 * np.mean(succ):.0f}%), mean {np.mean([r['steps'] for r in rs]):.0f} steps"
+             + (f"; failed: {why}" if why else ""))
     if record_coefficients:
         r0 = results[0]
         if r0.get("coefficients"):

@@ -53,7 +53,7 @@ def run_job(job):
     else:
         init = R.sample_fresh_state(env, R.episode_seed(job["seed"], job["suite"], job["task"], job["attempt"]))
     res = R.run_expert(env, text, init, record=job["render"], seed=job["attempt"],
-                       action_noise=job.get("action_noise", 0.0))
+                       action_noise=job.get("action_noise", 0.0), tail_steps=job.get("tail_steps", 0))
     res["solve_s"] = time.time() - t0
     if job["render"] and res["success"]:
         t1 = time.time()
@@ -147,19 +147,21 @@ def bddl_rel_name(task):
 
 
 def generate(suite, task_spec, demos, out_dir, seed=0, workers=2, max_attempts=None, compression=None,
-             render_meshes=RenderMeshes.SIMPLIFIED, action_noise=0.0):
+             render_meshes=RenderMeshes.SIMPLIFIED, action_noise=0.0, tail_steps=0):
     from .hdf5io import DemoWriter, write_json_atomic
 
     if demos < 1:
         raise SimError(f"--demos must be at least 1 (got {demos})")
     if not 0.0 <= action_noise <= 1.0:
         raise SimError(f"--action-noise must be in [0, 1] (got {action_noise})")
+    if tail_steps < 0:
+        raise SimError(f"--tail-steps must be at least 0 (got {tail_steps})")
     tasks = E.resolve_tasks(suite, task_spec)
     tasks = check_supported(tasks, task_spec)
     os.makedirs(out_dir, exist_ok=True)
     runner = Runner(workers)
     report = {"suite": suite, "seed": seed, "demos_per_task": demos, "workers": runner.workers,
-              **render_record(render_meshes), "action_noise": action_noise, "tasks": []}
+              **render_record(render_meshes), "action_noise": action_noise, "tail_steps": tail_steps, "tasks": []}
     ok_all = True
     t_all = time.time()
     try:
@@ -176,6 +178,7 @@ def generate(suite, task_spec, demos, out_dir, seed=0, workers=2, max_attempts=N
             env_name = TASK_MAPPING[info["problem_name"]].__name__
             extra = dict(render_record(render_meshes))
             extra["action_noise"] = action_noise
+            extra["tail_steps"] = tail_steps
             extra["object_poses"] = {"layout": "per object: position xyz (world), quaternion wxyz",
                                      "objects": _object_names(suite, task.index, render_meshes)}
             writer = DemoWriter(path, env_name, info, bddl_rel_name(task), text, kwargs, compression=compression,
@@ -188,7 +191,8 @@ def generate(suite, task_spec, demos, out_dir, seed=0, workers=2, max_attempts=N
             try:
                 jobs = (
                     {"suite": suite, "task": task.index, "attempt": a, "seed": seed, "mode": "fresh", "render": True,
-                     "render_meshes": str(render_meshes), "action_noise": action_noise}
+                     "render_meshes": str(render_meshes), "action_noise": action_noise,
+                     "tail_steps": tail_steps}
                     for a in range(limit)
                 )
                 gen = runner.ordered(jobs, want=lambda: demos - n_ok)

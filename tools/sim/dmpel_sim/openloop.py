@@ -12,6 +12,11 @@ and its actions are compared with the demo's:
            (near 0: the policy answers the same action whatever it sees)
   gripper_sign  fraction of steps whose predicted gripper command has the demo's sign
            (LIBERO's gripper: -1 open, +1 close; the last action dimension)
+  gripper_timing  where the wrong-sign steps are: within SWITCH_WINDOW steps of a demo
+           switch (open→close or close→open: a grasp or release early or late) or
+           elsewhere (a switch the demo does not make, e.g. an opening mid-carry), and
+           per demo switch the lag of the policy's nearest switch in the same direction
+           (steps, + late; None when it makes none within SWITCH_SEARCH steps)
 
 A policy that reaches a low training NLL but has r2 ≈ 0 and spread ≈ 0 has learned an
 action distribution that ignores its inputs; closed-loop success will be 0 then.
@@ -28,6 +33,43 @@ from .render_meshes import RenderMeshes
 CAMERAS = ("agentview_rgb", "eye_in_hand_rgb")
 STATES = ("joint_states", "gripper_states")
 DIMS = ("x", "y", "z", "roll", "pitch", "yaw", "gripper")
+SWITCH_WINDOW = 5    # wrong-sign steps this close to a demo switch count as timing
+SWITCH_SEARCH = 30   # how far a demo switch looks for the policy's matching switch
+
+
+def _switches(sign):
+    """(step, direction) of every sign change of one episode's gripper commands."""
+    return [(t, int(sign[t])) for t in range(1, len(sign)) if sign[t] != sign[t - 1]]
+
+
+def gripper_timing(pred, true, lengths):
+    """The wrong-sign steps split into near a demo switch and elsewhere, and each demo
+    switch's lag to the policy's nearest switch in the same direction."""
+    near = elsewhere = 0
+    lags = []
+    at = 0
+    for n in lengths:
+        ps, ts = np.sign(pred[at:at + n]), np.sign(true[at:at + n])
+        demo, policy = _switches(ts), _switches(ps)
+        for t in np.nonzero(ps != ts)[0]:
+            if any(abs(int(t) - s) < SWITCH_WINDOW for s, _ in demo):
+                near += 1
+            else:
+                elsewhere += 1
+        for s, d in demo:
+            cands = [p - s for p, pd in policy if pd == d and abs(p - s) <= SWITCH_SEARCH]
+            lags.append(min(cands, key=abs) if cands else None)
+        at += n
+    found = [lag for lag in lags if lag is not None]
+    return {
+        "window": SWITCH_WINDOW,
+        "near_switch": near,
+        "elsewhere": elsewhere,
+        "demo_switches": len(lags),
+        "lags": lags,
+        "mean_lag": float(np.mean(found)) if found else None,
+        "mean_abs_lag": float(np.mean(np.abs(found))) if found else None,
+    }
 
 
 def _demo_order(name):
@@ -91,7 +133,7 @@ def openloop(policy_dir, demo_file, episodes=None, slot=0, t_syn=1, top_k=None, 
             policy = dmpel_py.Policy(policy_dir, t_syn, top_k, **({"action": action} if action else {}))
         except RuntimeError as e:
             raise SimError(f"{policy_dir}: {e}")
-        pred, true = [], []
+        pred, true, lengths = [], [], []
         for name in names:  # one demo's frames in memory at a time
             g = f["data"][name]
             obs = {k: g[f"obs/{k}"][:] for k in CAMERAS + STATES}
@@ -105,6 +147,7 @@ def openloop(policy_dir, demo_file, episodes=None, slot=0, t_syn=1, top_k=None, 
                     np.asarray(obs["gripper_states"][t], dtype=np.float32),
                 ))
             true.append(a)
+            lengths.append(len(a))
     pred = np.stack(pred).astype(np.float64)
     true = np.concatenate(true).astype(np.float64)
     if pred.shape != true.shape:
@@ -131,6 +174,7 @@ def openloop(policy_dir, demo_file, episodes=None, slot=0, t_syn=1, top_k=None, 
         "r2": r2.tolist(),
         "spread": spread.tolist(),
         "gripper_sign": gripper_sign,
+        "gripper_timing": gripper_timing(pred[:, -1], true[:, -1], lengths),
     }
 
 
@@ -140,4 +184,8 @@ def format_table(rep):
     for i, d in enumerate(rep["dims"]):
         lines.append(f"{d:>8} {rep['mse'][i]:9.4f} {rep['var'][i]:9.4f} {rep['r2'][i]:7.3f} {rep['spread'][i]:7.3f}")
     lines.append(f"gripper sign right on {100 * rep['gripper_sign']:.1f}% of steps")
+    g = rep["gripper_timing"]
+    lag = "none matched" if g["mean_lag"] is None else f"mean lag {g['mean_lag']:+.1f} steps (|lag| {g['mean_abs_lag']:.1f})"
+    lines.append(f"wrong-sign steps: {g['near_switch']} within {g['window']} steps of a demo switch, "
+                 f"{g['elsewhere']} elsewhere; {g['demo_switches']} demo switches, {lag}")
     return "\n".join(lines)

@@ -24,7 +24,8 @@ def sample_fresh_state(env, ep_seed):
     return env.sim.get_state().flatten().copy()
 
 
-def run_expert(env, bddl_text, init_state, record=True, max_steps=MAX_STEPS, seed=0, action_noise=0.0):
+def run_expert(env, bddl_text, init_state, record=True, max_steps=MAX_STEPS, seed=0, action_noise=0.0,
+               tail_steps=0):
     """Run the expert from `init_state` (pre-settle), cameras off.
 
     Returns dict(success, steps, states, actions, model_xml, init_state, failed):
@@ -38,6 +39,12 @@ def run_expert(env, bddl_text, init_state, record=True, max_steps=MAX_STEPS, see
     corrects the drift, so the demos visit states off its own path together with the
     actions that lead back (noise injection at collection, for closed-loop robustness).
     The noise is independent per step, so it has mean 0 given the state.
+
+    `tail_steps` > 0: once the episode has succeeded (released, success held), the expert
+    goes on for up to that many more recorded steps (the rest of its release, then its
+    retreat upwards with the gripper open), so the demo shows the open gripper after the
+    release and not only the release's first steps; it stops early when the expert is
+    done or the success predicate no longer holds.
     """
     E.set_cameras(env, False)
     E.set_sim_state(env, init_state)
@@ -46,6 +53,7 @@ def run_expert(env, bddl_text, init_state, record=True, max_steps=MAX_STEPS, see
     states, actions = [], []
     hold = 0
     success = False
+    tail = 0
     for t in range(max_steps):
         recording = t >= SETTLE_STEPS
         if record and recording:
@@ -61,9 +69,22 @@ def run_expert(env, bddl_text, init_state, record=True, max_steps=MAX_STEPS, see
             hold += 1
         else:
             hold = 0
+        if success:
+            if hold == 0:  # this step undid the success: not recorded, so the demo ends succeeded
+                if record:
+                    states.pop()
+                    actions.pop()
+                break
+            tail -= 1
+            if tail <= 0 or expert.done:
+                break
+            continue
         if hold >= SUCCESS_HOLD and expert.phase in ("release", "retreat") and expert.phase_t >= 4:
             success = True
-            break
+            tail = tail_steps
+            if tail <= 0:
+                break
+            continue
         if expert.done:
             success = hold > 0
             break
