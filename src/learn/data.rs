@@ -282,6 +282,20 @@ pub fn samples(task: usize, data: &TaskData, episodes: Option<&[usize]>) -> Vec<
     out
 }
 
+/// Whether the window of `context` steps at `s` holds a gripper switch: two of its
+/// steps' gripper commands (the last action dimension) of different sign. Windows past
+/// the episode's end repeat its last step, as batches do.
+pub fn holds_gripper_switch(data: &TaskData, s: &Sample, context: usize, action_dim: usize) -> bool {
+    let ep = &data.episodes[s.episode];
+    if action_dim == 0 || ep.len == 0 {
+        return false;
+    }
+    let end = (s.start + context).min(ep.len);
+    let closed = |t: usize| ep.actions[t * action_dim + action_dim - 1] > 0.0;
+    let first = closed(s.start.min(ep.len - 1));
+    (s.start..end).any(|t| closed(t) != first)
+}
+
 /// Fisher–Yates with the learner's generator.
 pub fn shuffle<T>(v: &mut [T], rng: &mut SplitMix64) {
     for i in (1..v.len()).rev() {
@@ -462,4 +476,40 @@ pub fn frame_batch(
         windows: b,
         spans,
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A window holds a switch when two of its steps' gripper commands differ in sign; a
+    /// window running past the end sees the last step repeated (no switch there).
+    #[test]
+    fn a_window_holds_a_gripper_switch_when_its_commands_change_sign() {
+        let grip = [-1.0f32, -1.0, -1.0, 1.0, 1.0, 1.0, 1.0, -1.0];
+        let actions: Vec<f32> = grip.iter().flat_map(|&g| [0.1, 0.2, g]).collect();
+        let ep = Episode {
+            len: grip.len(),
+            embeddings: Vec::new(),
+            taps: Vec::new(),
+            tap_tokens: 0,
+            frames: Vec::new(),
+            joint: Vec::new(),
+            gripper: Vec::new(),
+            actions,
+        };
+        let spec = TaskSpec { task_id: 0, name: "t".into(), prepared: PathBuf::from("t.mcap"), cache: None };
+        let data = TaskData {
+            spec,
+            instruction: String::new(),
+            text: Vec::new(),
+            episodes: vec![ep],
+            frame: (0, 0),
+            convention: String::new(),
+        };
+        let holds = |start| holds_gripper_switch(&data, &Sample { task: 0, episode: 0, start }, 3, 3);
+        // windows [0,3) and [4,7) are constant; [1,4), [2,5), [5,8), [6,8) switch
+        let got: Vec<bool> = (0..8).map(holds).collect();
+        assert_eq!(got, [false, true, true, false, false, true, true, false]);
+    }
 }

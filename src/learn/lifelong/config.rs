@@ -118,6 +118,11 @@ pub struct LifelongConfig {
     pub router_growth: RouterGrowth,
     #[arg(long, default_value_t = LifelongConfig::DEFAULT_ROUTER_DROPOUT)]
     pub router_dropout: f64,
+    /// Every training window that holds a gripper switch (open↔close) is seen this many
+    /// times per epoch (1: once, like every other window)
+    #[serde(default = "default_switch_copies")]
+    #[arg(long, default_value_t = LifelongConfig::DEFAULT_SWITCH_COPIES)]
+    pub switch_copies: usize,
     /// DMPEL: what the router subtracts from its (standardised) input
     #[serde(default)]
     #[arg(long, value_enum, default_value_t = LifelongConfig::DEFAULT_ROUTER_CENTRE)]
@@ -200,6 +205,7 @@ impl LifelongConfig {
     pub const DEFAULT_ROUTER_GROWTH: RouterGrowth = RouterGrowth::Grow;
     pub const DEFAULT_ROUTER_DROPOUT: f64 = 0.15;
     pub const DEFAULT_ROUTER_CENTRE: RouterCentre = RouterCentre::Pretraining;
+    pub const DEFAULT_SWITCH_COPIES: usize = 1;
     pub const DEFAULT_REPLAY_RATIO: f64 = 0.05;
     pub const DEFAULT_REPLAY_EPOCHS: usize = 10;
     pub const DEFAULT_PRUNE_EVERY: usize = 1;
@@ -226,6 +232,7 @@ impl LifelongConfig {
             router_growth: Self::DEFAULT_ROUTER_GROWTH,
             router_dropout: Self::DEFAULT_ROUTER_DROPOUT,
             router_centre: Self::DEFAULT_ROUTER_CENTRE,
+            switch_copies: Self::DEFAULT_SWITCH_COPIES,
             replay_ratio: Self::DEFAULT_REPLAY_RATIO,
             replay_epochs: Self::DEFAULT_REPLAY_EPOCHS,
             prune_threshold: None,
@@ -248,6 +255,10 @@ impl LifelongConfig {
 }
 
 // serde's defaults for fields that older `run.json` files lack: the same constants
+
+fn default_switch_copies() -> usize {
+    LifelongConfig::DEFAULT_SWITCH_COPIES
+}
 
 fn default_prune_every() -> usize {
     LifelongConfig::DEFAULT_PRUNE_EVERY

@@ -20,7 +20,7 @@ use super::select::{heldout_nll, Candidate, EpochSelector};
 use super::Ctx;
 use crate::learn::checkpoint::{save_lifelong, Loaded, PolicyMeta};
 use crate::learn::coefficients::{coefficients, l2m_choice};
-use crate::learn::data::{cache_batch, samples, shuffle, Sample, TaskData};
+use crate::learn::data::{cache_batch, holds_gripper_switch, samples, shuffle, Sample, TaskData};
 use crate::learn::ewc::Ewc;
 use crate::learn::l2m;
 use crate::learn::packnet::PackNet;
@@ -63,7 +63,9 @@ pub fn learn_task(
     // 2. data: this task (training/held-out), ER's memory of earlier tasks
     let refs: Vec<&TaskData> = all.iter().collect();
     let slots: Vec<usize> = (0..all.len()).collect();
-    let (mut train, held) = split_samples(cfg, slot, task);
+    let (train, held) = split_samples(cfg, slot, task);
+    // what an epoch passes over: `train`, windows holding a gripper switch `switch_copies` times
+    let mut epoch_windows = with_switch_copies(cfg, &st, task, &train);
     if let Some(offset) = dmpel::centre_router(cfg, &mut st, &train, &refs, &slots, dev)? {
         log(format!("  router input centred on this task's {} windows (mean |centre| {offset:.2})", train.len()));
     }
@@ -77,7 +79,7 @@ pub fn learn_task(
     // 3. trainable vars, the trainer and the task's random streams
     let tr = experts::trainable(method, &mut st, pack.as_ref(), cfg.packnet_shared, slot)?;
     let trainable = tr.count;
-    let per_epoch = train.len().div_ceil(cfg.batch);
+    let per_epoch = epoch_windows.len().div_ceil(cfg.batch);
     let router_scale = cfg.router_lr.map_or(1.0, |lr| lr / cfg.optim.lr);
     let Trainable { vars, router, masks, base: trained_base, .. } = tr;
     let groups = vec![(vars, 1.0), (router, router_scale)];
@@ -93,16 +95,21 @@ pub fn learn_task(
     let mut ts =
         TaskState { slot, epochs: cfg.epochs, trainable, experts: d, storage_bytes: storage, ..Default::default() };
     let mut selection_log = Vec::new();
+    let copies = if epoch_windows.len() > train.len() {
+        format!(" (+{} copies of windows holding a gripper switch)", epoch_windows.len() - train.len())
+    } else {
+        String::new()
+    };
     log(format!(
-        "  trainable parameters: {trainable}; experts per layer: {d}; {} windows, {per_epoch} batches/epoch",
+        "  trainable parameters: {trainable}; experts per layer: {d}; {} windows{copies}, {per_epoch} batches/epoch",
         train.len()
     ));
     let epoch_data = EpochData { refs: &refs, slots: &slots, memory: &memory, trained_base: &trained_base, d };
     for epoch in 1..=cfg.epochs {
         let te = Instant::now();
-        shuffle(&mut train, &mut streams.order);
+        shuffle(&mut epoch_windows, &mut streams.order);
         let last = epoch == cfg.epochs;
-        let mean = train_epoch(ctx, &st, &epoch_data, &train, &mut trainer, &mut streams, ewc, last)?
+        let mean = train_epoch(ctx, &st, &epoch_data, &epoch_windows, &mut trainer, &mut streams, ewc, last)?
             / per_epoch.max(1) as f64;
         ts.losses.push(mean);
         let gs = trainer.take_grad_stats();
@@ -235,6 +242,19 @@ struct EpochData<'a> {
     trained_base: &'a [(String, Var)],
     /// Experts per adapted layer.
     d: usize,
+}
+
+/// The windows of an epoch: `train`, plus `switch_copies − 1` more copies of every window
+/// that holds a gripper switch.
+fn with_switch_copies(cfg: &LifelongConfig, st: &Loaded, task: &TaskData, train: &[Sample]) -> Vec<Sample> {
+    let mut out = train.to_vec();
+    if cfg.switch_copies > 1 {
+        let (t, a) = (st.policy.cfg.context, st.policy.cfg.action_dim);
+        for s in train.iter().filter(|s| holds_gripper_switch(task, s, t, a)) {
+            out.extend(std::iter::repeat_n(*s, cfg.switch_copies - 1));
+        }
+    }
+    out
 }
 
 /// One pass over `train` (already shuffled); the sum of the batches' losses.
