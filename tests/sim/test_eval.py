@@ -285,7 +285,10 @@ def test_eval_with_checkpoint(tiny_checkpoint, tmp_path):
     (task,) = rep["tasks"]
     assert task["instruction"] == INSTRUCTION
     # one epoch on two demos does not solve the task in 5 steps
-    assert task["episodes"] == [{"init_state": 0, "success": False, "steps": 5}]
+    (ep,) = task["episodes"]
+    assert {k: ep[k] for k in ("init_state", "success", "steps")} == {"init_state": 0, "success": False, "steps": 5}
+    # how it ended: 5 steps do not lift the object
+    assert ep["failure"] == "not-lifted" and ep["lift_m"] < 0.03 and ep["closes"] >= 0
     assert "coefficients" not in rep  # no router in a pretrained checkpoint
 
 
