@@ -327,6 +327,11 @@ fn is_zero(n: &u32) -> bool {
 }
 
 impl Failures {
+    /// Failed episodes of every class.
+    pub fn total(&self) -> u32 {
+        self.not_lifted + self.dropped + self.held + self.other
+    }
+
     /// "2 not lifted, 1 dropped" (classes with a count only; "none" without any).
     pub fn describe(&self) -> String {
         let parts: Vec<String> =

@@ -282,18 +282,15 @@ pub fn samples(task: usize, data: &TaskData, episodes: Option<&[usize]>) -> Vec<
     out
 }
 
-/// Whether the window of `context` steps at `s` holds a gripper switch: two of its
-/// steps' gripper commands (the last action dimension) of different sign. Windows past
-/// the episode's end repeat its last step, as batches do.
+/// Whether the window of `context` steps at `s` (a start inside its episode, as
+/// [`samples`] gives) holds a gripper switch: two of its steps' gripper commands (the
+/// last action dimension) of different sign. Windows past the episode's end repeat its
+/// last step, as batches do, so no switch is there.
 pub fn holds_gripper_switch(data: &TaskData, s: &Sample, context: usize, action_dim: usize) -> bool {
     let ep = &data.episodes[s.episode];
-    if action_dim == 0 || ep.len == 0 {
-        return false;
-    }
-    let end = (s.start + context).min(ep.len);
     let closed = |t: usize| ep.actions[t * action_dim + action_dim - 1] > 0.0;
-    let first = closed(s.start.min(ep.len - 1));
-    (s.start..end).any(|t| closed(t) != first)
+    let end = (s.start + context).min(ep.len);
+    (s.start..end).any(|t| closed(t) != closed(s.start))
 }
 
 /// Fisher–Yates with the learner's generator.

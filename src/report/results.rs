@@ -155,7 +155,7 @@ fn check(r: &Results) -> Checked<usize> {
             }
             let episodes = r.report_episodes.unwrap_or(0);
             for (k, f) in row.iter().enumerate() {
-                let n = f.map_or(0, |f| f.not_lifted + f.dropped + f.held + f.other);
+                let n = f.map_or(0, |f| f.total());
                 if n > episodes {
                     return bad(format!("failures[{l}][{k}]"), format!("{n} failed episodes of {episodes}"));
                 }

@@ -11,7 +11,7 @@ use super::rundir::{task_dir, write_atomic, TaskState};
 use super::Ctx;
 use crate::learn::data::{Manifest, TaskData};
 use crate::learn::policy::SUBMODULES;
-use crate::results::{self, EvalReport, Failures, Params, Results, Seconds, SelectionSource};
+use crate::results::{self, EvalReport, Params, Results, Seconds, SelectionSource};
 
 /// Gathers every finished task's records into `results.json` (pipelines/RUNS.md).
 pub fn write_results(ctx: &Ctx, all: &[TaskData], manifest: &Manifest) -> anyhow::Result<PathBuf> {
@@ -85,8 +85,7 @@ fn build_results(
     let matrix: Vec<Vec<f64>> = reports.iter().map(EvalReport::rates).collect();
     let failures: Vec<Vec<_>> = reports.iter().map(EvalReport::failures).collect();
     // present once a failed report episode says how it ended
-    let classified = |f: &Option<Failures>| f.is_some_and(|f| f != Failures::default());
-    let failures = failures.iter().flatten().any(classified).then_some(failures);
+    let failures = failures.iter().flatten().any(|f| f.is_some_and(|f| f.total() > 0)).then_some(failures);
     let report_episodes = match (&cfg.eval, matrix.is_empty()) {
         (Some(eval), false) => Some(u32::try_from(eval.report_episodes)?),
         _ => None,
@@ -283,7 +282,7 @@ mod tests {
 
     #[test]
     fn failed_episodes_by_class_reach_results_and_the_report() {
-        use crate::results::{EvalEpisode, Failure};
+        use crate::results::{EvalEpisode, Failure, Failures};
         let cfg = closed_loop_config();
         let states = [state(0, [0.2, 0.6], 2), state(1, [0.4, 0.4], 1)];
         let ep = |init_state, failure: Option<Failure>| EvalEpisode {

@@ -195,11 +195,6 @@ def _task_data(task):
     return _TASK_DATA[key]
 
 
-def _bddl_text(task):
-    with open(task.bddl_path, "r", encoding="utf-8") as fh:
-        return fh.read()
-
-
 def _action(a, step):
     a = np.asarray(a, dtype=np.float64).reshape(-1)
     if a.shape != (7,):
@@ -214,7 +209,7 @@ def run_episode(job):
     from .generate import _task_env
     from .rollout import episode_seed
 
-    env, task, _ = _task_env(job["suite"], job["task"], job.get("render_meshes", "simplified"))
+    env, task, bddl_text = _task_env(job["suite"], job["task"], job.get("render_meshes", "simplified"))
     policy = _policy(job["policy"])
     instruction, states = _task_data(task)
     want_images = bool(policy.cameras or job["video"])
@@ -229,7 +224,7 @@ def run_episode(job):
             E.set_cameras(env, want_images)  # render only the observation the policy starts from
         obs, _, _, _ = env.step(NOOP)
 
-    outcome = Outcome.of(env, _bddl_text(task))
+    outcome = Outcome.of(env, bddl_text)
     where = f"{job['suite']}[{job['task']}] init state {job['init_state']}"
     try:
         policy.begin(env, task, instruction, job["slot"])
