@@ -47,7 +47,9 @@ struct Setup {
     root: PathBuf,
     manifest: PathBuf,
     pretrained: PathBuf,
-    /// The same pretraining with `--readout grid:2`, and a manifest of its caches.
+    /// The same pretraining with `--readout grid:2`, the agentview camera read by its
+    /// class token alone (`--class-token-camera`) and a gripper logit (`--gripper-head
+    /// logit`), and a manifest of its caches.
     grid_pretrained: PathBuf,
     grid_manifest: PathBuf,
 }
@@ -109,10 +111,14 @@ fn setup() -> &'static Setup {
             "1e-3",
             "--readout",
             "grid:2",
+            "--class-token-camera",
+            "obs/agentview_rgb",
+            "--gripper-head",
+            "logit",
             "-o",
             s(&grid_pretrained),
         ]);
-        ok(&o, "pretrain --readout grid:2");
+        ok(&o, "pretrain --readout grid:2 --class-token-camera --gripper-head logit");
         let grid_caches = root.join("grid-caches");
         let o = common::run(&[
             "cache-embeddings",
@@ -717,12 +723,18 @@ fn runtime_on_raw_frames_matches_the_training_path_on_caches() {
     for window in [RouterWindow::Mean, RouterWindow::First] {
         runtime_matches_training_path(st, &st.pretrained, &st.manifest, &stats, window);
     }
-    // the grid readout: (4 + 1)·64 values per frame, a scale floor on the images' statistics
+    // the grid readout: (4 + 1)·64 values per frame, a scale floor on the grid's statistics;
+    // the agentview token reads the class token alone (its statistics unfloored), the
+    // gripper is a logit
     let pc = dmpel::learn::checkpoint::read_pretrained_config(&st.grid_pretrained).expect("config");
     let grid_stats = pc.policy.input_stats.clone().expect("input_stats");
     assert_eq!(grid_stats["/embed/obs/agentview_rgb"].dim(), 5 * 64);
-    assert!(grid_stats["/embed/obs/agentview_rgb"].scale_floor.is_some_and(|f| f > 0.0));
+    assert!(grid_stats["/embed/obs/eye_in_hand_rgb"].scale_floor.is_some_and(|f| f > 0.0));
+    assert_eq!(grid_stats["/embed/obs/agentview_rgb"].scale_floor, None);
     assert_eq!(grid_stats["obs/joint_states"].scale_floor, None);
+    assert_eq!(pc.policy.class_token_cameras, ["obs/agentview_rgb"]);
+    assert_eq!(pc.policy.gripper_head, dmpel::learn::gmm::GripperHead::Logit);
+    assert_eq!(pc.policy.router_input(), 64 + 5 * 64 + 64 + 7 + 2);
     runtime_matches_training_path(st, &st.grid_pretrained, &st.grid_manifest, &grid_stats, RouterWindow::Mean);
 }
 
@@ -1565,4 +1577,16 @@ fn probe_objects_and_pretraining_state_loss() {
     let o = learn(&["pretrain", "--manifest", s(&manifest), "--readout", "grid:9", "-o", s(&root.join("bad"))]);
     let err = common::stderr(&o);
     assert!(!o.status.success() && err.contains("--readout grid:9") && err.contains("8×8"), "{err}");
+    // a class-token camera needs a grid readout and one of the policy's cameras
+    let bad = root.join("bad");
+    for (extra, says) in [
+        (["--readout", "class", "--class-token-camera", "obs/agentview_rgb"], "needs a grid readout"),
+        (["--readout", "grid:2", "--class-token-camera", "obs/wrist_rgb"], "obs/wrist_rgb"),
+    ] {
+        let mut args = vec!["pretrain", "--manifest", s(&manifest), "-o", s(&bad)];
+        args.extend(extra);
+        let o = learn(&args);
+        let err = common::stderr(&o);
+        assert!(!o.status.success() && err.contains(says) && !bad.exists(), "{err}");
+    }
 }

@@ -10,7 +10,7 @@ use candle_nn::VarBuilder;
 use dmpel::learn::attention::BlockCausalAttention;
 use dmpel::learn::film::Film;
 use dmpel::learn::frozen::frozen_linear;
-use dmpel::learn::gmm::{gmm_nll, mode_mean, RELEASE_MIN_STD};
+use dmpel::learn::gmm::{gmm_nll, gripper_bce, mode_mean, GmmOut, RELEASE_MIN_STD};
 use dmpel::learn::lora::LoraLinear;
 use dmpel::learn::router::{pad_coefficients, top_k_per_group, Router, RouterConfig};
 use dmpel::learn::{LearnError, Result};
@@ -524,6 +524,50 @@ fn gmm_nll_gradient_and_value() {
     // Far-away actions with tiny std stay finite (log-sum-exp).
     let far = gmm_nll(&mu, &t(-30.0, &[b, k, a]), &lg, &t(0.99, &[b, a]), RELEASE_MIN_STD).unwrap();
     assert!(far.to_vec1::<f64>().unwrap().iter().all(|v| v.is_finite() && *v > 0.0));
+}
+
+/// The gripper logit's cross-entropy: its gradient, its value (−log σ(±l)), and the head's
+/// NLL with a logit is the arm mixture's NLL plus it, every parameter getting gradient.
+#[test]
+fn gripper_logit_gradient_and_value() {
+    let mut rng = SplitMix64::new(13);
+    let (b, t, k, a) = (2, 3, 2, 2);
+    let l = var(&mut rng, &[b * t]);
+    let cmd = Tensor::new(&[1.0f64, -1.0, 1.0, -1.0, 0.7, -0.2], &Device::Cpu).unwrap();
+    check_grad("gripper_bce", &[("logits", &l)], &|| Ok(gripper_bce(&l, &cmd)?.sum_all()?));
+    let lv: Vec<f64> = l.flatten_all().unwrap().to_vec1().unwrap();
+    let got: Vec<f64> = gripper_bce(&l, &cmd).unwrap().to_vec1().unwrap();
+    for (i, (x, c)) in lv.iter().zip(cmd.to_vec1::<f64>().unwrap()).enumerate() {
+        let y = if c > 0.0 { 1.0 } else { -1.0 };
+        assert!((got[i] - (1.0 + (-y * x).exp()).ln()).abs() < 1e-12, "step {i}");
+    }
+    let (mu, sc, lg) = (var(&mut rng, &[b, t, k, a]), var(&mut rng, &[b, t, k, a]), var(&mut rng, &[b, t, k]));
+    let g = var(&mut rng, &[b, t]);
+    let arm = (randn(&mut rng, &[b, t, a]) * 0.5).unwrap().tanh().unwrap();
+    let actions = Tensor::cat(&[&arm, &cmd.reshape((b, t, 1)).unwrap()], 2).unwrap();
+    let mask = Tensor::ones((b, t), DType::F64, &Device::Cpu).unwrap();
+    let out = || GmmOut {
+        means: mu.as_tensor().clone(),
+        scales: sc.as_tensor().clone(),
+        logits: lg.as_tensor().clone(),
+        min_std: 0.05,
+        gripper: Some(g.as_tensor().clone()),
+    };
+    let vars = [("means", &mu), ("scales", &sc), ("logits", &lg), ("gripper", &g)];
+    check_grad("head nll with a gripper logit", &vars, &|| out().nll(&actions, &mask));
+    let flat = |x: &Var, d: usize| x.as_tensor().reshape(((b * t), d)).unwrap();
+    let mixture = gmm_nll(
+        &mu.as_tensor().reshape((b * t, k, a)).unwrap(),
+        &sc.as_tensor().reshape((b * t, k, a)).unwrap(),
+        &flat(&lg, k),
+        &arm.reshape((b * t, a)).unwrap(),
+        0.05,
+    )
+    .unwrap();
+    let bce = gripper_bce(&g.as_tensor().reshape(b * t).unwrap(), &cmd).unwrap();
+    let want = (mixture + bce).unwrap().mean_all().unwrap().to_scalar::<f64>().unwrap();
+    let have = out().nll(&actions, &mask).unwrap().to_scalar::<f64>().unwrap();
+    assert!((have - want).abs() < 1e-12, "{have} vs {want}");
 }
 
 #[test]

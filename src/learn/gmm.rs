@@ -5,7 +5,8 @@
 //! Raw head outputs: means (B, K, A) → tanh; scales (B, K, A) → std = softplus + min_std
 //! (the policy's `min_std`, 1e-4 by default); logits (B, K) → mixture weights by softmax.
 //!
-//! The inference action is one of [`ActionChoice`].
+//! The inference action is one of [`ActionChoice`]. With [`GripperHead::Logit`] the
+//! mixture covers the arm's dimensions only and the gripper is a Bernoulli logit beside it.
 
 use candle_core::{DType, Tensor, D};
 use serde::{Deserialize, Serialize};
@@ -25,6 +26,51 @@ pub const RELEASE_MIN_STD: f64 = 1e-4;
 /// 10 demos) held-out open-loop R² of x/y/z is −0.21/−0.74/−0.37 with 1e-4 and
 /// 0.83/0.91/0.80 with 0.05 (tools/sim/README.md, "Learning").
 pub const DEFAULT_MIN_STD: f64 = 0.05;
+
+/// How the policy's head gives the gripper, the last action dimension (LIBERO: −1 open,
+/// +1 close).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "kebab-case")]
+pub enum GripperHead {
+    /// The mixture's last dimension, like the arm's (METHOD.md §2).
+    #[default]
+    Gmm,
+    /// One logit per step beside a mixture over the arm's dimensions, trained with
+    /// binary cross-entropy on the command's sign; the policy closes where it is > 0.
+    Logit,
+}
+
+impl GripperHead {
+    pub fn is_gmm(&self) -> bool {
+        *self == GripperHead::Gmm
+    }
+
+    /// The mixture's dimensions for an action of `action_dim`.
+    pub fn mixture_dims(self, action_dim: usize) -> usize {
+        match self {
+            GripperHead::Gmm => action_dim,
+            GripperHead::Logit => action_dim - 1,
+        }
+    }
+
+    /// The head's outputs beside the mixture's.
+    pub fn extra_outputs(self) -> usize {
+        match self {
+            GripperHead::Gmm => 0,
+            GripperHead::Logit => 1,
+        }
+    }
+}
+
+/// Per-sample binary cross-entropy (B) of gripper logits (B) against commands (B): the
+/// target is the command's sign (> 0: close), −log σ(y·l) = softplus(−y·l), y = ±1.
+pub fn gripper_bce(logits: &Tensor, commands: &Tensor) -> Result<Tensor> {
+    if logits.dims() != commands.dims() {
+        return Err(shape_err("gripper_bce", format!("logits {:?}, commands {:?}", logits.dims(), commands.dims())));
+    }
+    let y = commands.gt(0.0)?.to_dtype(logits.dtype())?.affine(2.0, -1.0)?;
+    Ok(softplus(&(logits * y)?.neg()?)?)
+}
 
 /// How the action is read from the mixture at inference. The gripper is the last
 /// action dimension; LIBERO's gripper command is −1 (open) or +1 (close).
@@ -177,33 +223,47 @@ pub fn choose_action(
     Ok(Tensor::from_vec(out, (b, a), means.device())?.to_dtype(means.dtype())?)
 }
 
-/// The GMM parameters of every step: means and scales (B, T, K, A), logits (B, T, K).
+/// The head's parameters of every step: the mixture's means and scales (B, T, K, A),
+/// its logits (B, T, K); with [`GripperHead::Logit`] the gripper logits (B, T) and a
+/// mixture over the arm's A = action_dim − 1 dimensions.
 pub struct GmmOut {
     pub means: Tensor,
     pub scales: Tensor,
     pub logits: Tensor,
     /// The policy's std floor.
     pub min_std: f64,
+    /// The gripper logits (B, T) of [`GripperHead::Logit`]; None: the mixture's last dimension.
+    pub gripper: Option<Tensor>,
 }
 
 impl GmmOut {
-    /// NLL of every step's action (B, T, A) → (B·T), and the mask (B, T) flattened alike.
+    /// NLL of every step's action (B, T, action_dim) → (B·T), and the mask (B, T)
+    /// flattened alike: the mixture's, plus the gripper's cross-entropy with a logit.
     fn step_nll(&self, actions: &Tensor, mask: &Tensor) -> Result<(Tensor, Tensor)> {
         let (b, t, k, a) = self.means.dims4()?;
-        let per = gmm_nll(
+        let arm = match self.gripper {
+            Some(_) => actions.narrow(D::Minus1, 0, a)?,
+            None => actions.clone(),
+        };
+        let mut per = gmm_nll(
             &self.means.reshape((b * t, k, a))?,
             &self.scales.reshape((b * t, k, a))?,
             &self.logits.reshape((b * t, k))?,
-            &actions.reshape((b * t, a))?,
+            &arm.reshape((b * t, a))?,
             self.min_std,
         )?;
+        if let Some(g) = &self.gripper {
+            let cmd = actions.narrow(D::Minus1, a, 1)?.reshape(b * t)?;
+            per = (per + gripper_bce(&g.reshape(b * t)?, &cmd)?)?;
+        }
         Ok((per, mask.reshape(b * t)?))
     }
 
     /// Masked mean NLL of the actions (B, T, A) over valid steps (mask (B, T)).
     pub fn nll(&self, actions: &Tensor, mask: &Tensor) -> Result<Tensor> {
         let (per, m) = self.step_nll(actions, mask)?;
-        Ok(((per * &m)?.sum_all()? / m.sum_all()?.to_scalar::<f32>()?.max(1.0) as f64)?)
+        let n = m.sum_all()?.to_dtype(DType::F64)?.to_scalar::<f64>()?;
+        Ok(((per * &m)?.sum_all()? / n.max(1.0))?)
     }
 
     /// NLL summed over valid steps and the number of valid steps: for held-out evaluation.
@@ -214,9 +274,19 @@ impl GmmOut {
 
     /// The action of step `t` of every sample, (B, A), read by `choice` (`rng` draws
     /// the modes of [`ActionChoice::Sample`]).
+    ///
+    /// With a gripper logit the arm is read from the mixture (`gripper-sign`: its
+    /// likeliest mode) and the gripper closes where the logit is > 0.
     pub fn action(&self, t: usize, choice: ActionChoice, rng: Option<&mut SplitMix64>) -> Result<Tensor> {
         let step = |x: &Tensor| x.narrow(1, t, 1)?.squeeze(1);
-        choose_action(&step(&self.means)?, &step(&self.scales)?, &step(&self.logits)?, self.min_std, choice, rng)
+        let (means, scales, logits) = (step(&self.means)?, step(&self.scales)?, step(&self.logits)?);
+        let Some(g) = &self.gripper else {
+            return choose_action(&means, &scales, &logits, self.min_std, choice, rng);
+        };
+        let choice = if choice == ActionChoice::GripperSign { ActionChoice::Mode } else { choice };
+        let arm = choose_action(&means, &scales, &logits, self.min_std, choice, rng)?; // (B, A)
+        let close = g.narrow(1, t, 1)?.gt(0.0)?.to_dtype(arm.dtype())?.affine(2.0, -1.0)?; // (B, 1)
+        Ok(Tensor::cat(&[&arm, &close], 1)?)
     }
 }
 
@@ -227,6 +297,30 @@ mod tests {
 
     fn t3(v: Vec<f64>, s: (usize, usize, usize)) -> Tensor {
         Tensor::from_vec(v, s, &Device::Cpu).expect("tensor")
+    }
+
+    /// With a gripper logit the action is the arm mixture's likeliest mode and the
+    /// logit's sign, for every read-out rule.
+    #[test]
+    fn a_gripper_logit_decides_the_gripper() {
+        let dev = Device::Cpu;
+        // B = 2 samples, T = 1 step, K = 2 modes over one arm dimension
+        let out = GmmOut {
+            means: Tensor::new(&[[[[0.4f64], [-0.6]]], [[[0.2], [0.9]]]], &dev).expect("means"),
+            scales: Tensor::zeros((2, 1, 2, 1), DType::F64, &dev).expect("scales"),
+            logits: Tensor::new(&[[[2.0f64, 0.0]], [[0.0, 3.0]]], &dev).expect("logits"),
+            min_std: 0.05,
+            gripper: Some(Tensor::new(&[[0.3f64], [-0.1]], &dev).expect("gripper")),
+        };
+        let want = vec![vec![0.4f64.tanh(), 1.0], vec![0.9f64.tanh(), -1.0]];
+        for choice in [ActionChoice::Mode, ActionChoice::GripperSign] {
+            let got: Vec<Vec<f64>> = out.action(0, choice, None).and_then(|a| Ok(a.to_vec2()?)).expect("action");
+            assert_eq!(got, want, "{}", choice.name());
+        }
+        let mut rng = SplitMix64::new(1);
+        let sampled: Vec<Vec<f64>> =
+            out.action(0, ActionChoice::Sample, Some(&mut rng)).and_then(|a| Ok(a.to_vec2()?)).expect("sample");
+        assert_eq!((sampled[0][1], sampled[1][1]), (1.0, -1.0));
     }
 
     #[test]

@@ -34,7 +34,7 @@
 
 use std::collections::BTreeMap;
 
-use candle_core::{Device, Tensor};
+use candle_core::{Device, Tensor, D};
 use serde::{Deserialize, Serialize};
 
 use super::policy::PolicyConfig;
@@ -224,14 +224,19 @@ pub struct InputNorm {
     text: Option<Affine>,
     /// The router input [images…, text, joint, gripper], concatenated.
     router: Option<Affine>,
+    /// Per camera: the leading values of its embedding the policy reads, when fewer than
+    /// all ([`PolicyConfig::image_width`]).
+    views: Vec<Option<usize>>,
 }
 
 impl InputNorm {
     /// From `cfg.input_stats` (the identity without them); every recorded key must fit
     /// its input's width.
     pub fn new(cfg: &PolicyConfig, device: &Device) -> Result<Self> {
+        let views: Vec<Option<usize>> =
+            (0..cfg.cameras.len()).map(|c| Some(cfg.image_width(c)).filter(|&w| w < cfg.image_dim)).collect();
         let Some(stats) = &cfg.input_stats else {
-            return Ok(InputNorm { images: vec![None; cfg.cameras.len()], ..Default::default() });
+            return Ok(InputNorm { images: vec![None; cfg.cameras.len()], views, ..Default::default() });
         };
         let mut parts: Vec<(String, usize)> =
             cfg.cameras.iter().map(|c| (image_key(c), cfg.image_dim)).collect::<Vec<_>>();
@@ -244,19 +249,23 @@ impl InputNorm {
         }
         let (mut shift, mut scale) = (Vec::new(), Vec::new());
         let mut affines = Vec::new();
-        for (key, dim) in &parts {
+        for (i, (key, dim)) in parts.iter().enumerate() {
+            // a camera's statistics cover its whole embedding; its token reads the leading `width`
+            let width = views.get(i).copied().flatten().unwrap_or(*dim);
             match stats.get(key) {
                 Some(s) => {
                     s.check(key, *dim)?;
-                    let (m, sd) = s.affine();
+                    let (mut m, mut sd) = s.affine();
+                    m.truncate(width);
+                    sd.truncate(width);
                     affines.push(Some(Affine::new(&m, &sd, device)?));
                     shift.extend(m);
                     scale.extend(sd);
                 }
                 None => {
                     affines.push(None);
-                    shift.extend(std::iter::repeat_n(0.0, *dim));
-                    scale.extend(std::iter::repeat_n(1.0, *dim));
+                    shift.extend(std::iter::repeat_n(0.0, width));
+                    scale.extend(std::iter::repeat_n(1.0, width));
                 }
             }
         }
@@ -268,7 +277,16 @@ impl InputNorm {
         let text = it.next().flatten();
         let joint = it.next().flatten();
         let gripper = it.next().flatten();
-        Ok(InputNorm { joint, gripper, images, text, router })
+        Ok(InputNorm { joint, gripper, images, text, router, views })
+    }
+
+    /// Camera `c`'s embedding (…, image_dim) as its token reads it: the leading
+    /// [`PolicyConfig::image_width`] values.
+    pub fn view(&self, c: usize, x: &Tensor) -> Result<Tensor> {
+        match self.views.get(c).copied().flatten() {
+            Some(w) => Ok(x.narrow(D::Minus1, 0, w)?),
+            None => Ok(x.clone()),
+        }
     }
 
     fn apply(a: &Option<Affine>, x: &Tensor) -> Result<Tensor> {
@@ -287,7 +305,7 @@ impl InputNorm {
         Self::apply(&self.gripper, x)
     }
 
-    /// Camera `c`'s image embedding (…, image_dim).
+    /// Camera `c`'s image embedding as its token reads it (…, [`Self::view`]'s width).
     pub fn image(&self, c: usize, x: &Tensor) -> Result<Tensor> {
         Self::apply(self.images.get(c).unwrap_or(&None), x)
     }
@@ -337,18 +355,26 @@ pub fn fold_into_linear(weight: &Tensor, bias: &Tensor, shift: &[f32], scale: &[
 /// Folds the embedding statistics in `stats` (image embeddings, text) into the base
 /// weights of the layers that read them (`vision.<camera>`, `text.proj`) in `vm`.
 pub fn fold_embedding_stats(vm: &candle_nn::VarMap, cfg: &PolicyConfig, stats: &InputStats) -> Result<()> {
-    let mut layers: Vec<(String, String)> =
-        cfg.cameras.iter().map(|c| (image_key(c), format!("vision.{}", super::policy::camera_name(c)))).collect();
-    layers.push((TEXT_KEY.into(), "text.proj".into()));
+    let mut layers: Vec<(String, String, Option<usize>)> = cfg
+        .cameras
+        .iter()
+        .enumerate()
+        .map(|(i, c)| (image_key(c), format!("vision.{}", super::policy::camera_name(c)), Some(cfg.image_width(i))))
+        .collect();
+    layers.push((TEXT_KEY.into(), "text.proj".into(), None));
     let data = vm.data().lock().map_err(|_| shape_err("fold input stats", "var map lock poisoned"))?;
-    for (key, layer) in layers {
+    for (key, layer, width) in layers {
         let Some(s) = stats.get(&key) else { continue };
         let get = |n: &str| {
             data.get(&format!("{layer}.{n}"))
                 .ok_or_else(|| shape_err("fold input stats", format!("no tensor `{layer}.{n}`")))
         };
         let (w, b) = (get("weight")?, get("bias")?);
-        let (shift, scale) = s.affine();
+        let (mut shift, mut scale) = s.affine();
+        if let Some(w) = width {
+            shift.truncate(w);
+            scale.truncate(w);
+        }
         let (w2, b2) = fold_into_linear(w.as_tensor(), b.as_tensor(), &shift, &scale)?;
         w.set(&w2)?;
         b.set(&b2)?;
@@ -407,9 +433,29 @@ mod tests {
     /// and standardising the embeddings leaves its outputs on raw inputs unchanged.
     #[test]
     fn folded_policy_computes_what_it_computed_on_raw_embeddings() {
-        use crate::learn::policy::{init_vars, Inputs, Policy, PolicyConfig};
+        use crate::learn::policy::PolicyConfig;
+        folded_policy_keeps_its_outputs(PolicyConfig::cpu(vec![
+            "obs/agentview_rgb".into(),
+            "obs/eye_in_hand_rgb".into(),
+        ]));
+    }
+
+    /// The same with a grid readout whose agentview token reads the class token alone:
+    /// the fold takes that camera's leading statistics only.
+    #[test]
+    fn folding_a_class_token_camera_uses_its_leading_statistics() {
+        use crate::learn::policy::PolicyConfig;
+        let mut cfg = PolicyConfig::cpu(vec!["obs/agentview_rgb".into(), "obs/eye_in_hand_rgb".into()]);
+        cfg.clip.vision_config.readout = crate::embed::readout::Readout::Grid(2);
+        cfg.image_dim = cfg.clip.vision_config.embedding_dim();
+        cfg.class_token_cameras = vec!["obs/agentview_rgb".into()];
+        assert_eq!((cfg.image_width(0), cfg.image_width(1)), (64, 5 * 64));
+        folded_policy_keeps_its_outputs(cfg);
+    }
+
+    fn folded_policy_keeps_its_outputs(cfg: crate::learn::policy::PolicyConfig) {
+        use crate::learn::policy::{init_vars, Inputs, Policy};
         let dev = Device::Cpu;
-        let cfg = PolicyConfig::cpu(vec!["obs/agentview_rgb".into(), "obs/eye_in_hand_rgb".into()]);
         let vm = candle_nn::VarMap::new();
         let vb = candle_nn::VarBuilder::from_varmap(&vm, candle_core::DType::F32, &dev);
         let raw_policy = Policy::new(cfg.clone(), vb.clone()).expect("policy");

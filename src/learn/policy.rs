@@ -29,7 +29,7 @@ use super::attention::BlockCausalAttention;
 use super::film::Film;
 use super::frozen::Lin;
 pub use super::gmm::GmmOut;
-use super::gmm::{DEFAULT_MIN_STD, RELEASE_MIN_STD};
+use super::gmm::{GripperHead, DEFAULT_MIN_STD, RELEASE_MIN_STD};
 use super::lora::{LoraConfig, LoraLinear};
 use super::normalize::{InputNorm, InputStats};
 use super::tap::TapBlocks;
@@ -93,6 +93,15 @@ pub struct PolicyConfig {
     /// Which steps of a window the router's input averages ([`RouterWindow`]).
     #[serde(default, skip_serializing_if = "RouterWindow::is_mean")]
     pub router_window: RouterWindow,
+    /// Cameras whose token (and router input) reads only the class token of a grid
+    /// readout, the first `hidden_size` values of its embedding (`pretrain
+    /// --class-token-camera`); the other cameras read the whole readout. Empty: every
+    /// camera reads the whole readout.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub class_token_cameras: Vec<String>,
+    /// How the head gives the gripper ([`GripperHead`]; `pretrain --gripper-head`).
+    #[serde(default, skip_serializing_if = "GripperHead::is_gmm")]
+    pub gripper_head: GripperHead,
 }
 
 /// Which steps of a window the router's input r averages. Training windows run from a
@@ -173,6 +182,8 @@ impl PolicyConfig {
             min_std: DEFAULT_MIN_STD,
             input_stats: None,
             router_window: RouterWindow::Mean,
+            class_token_cameras: Vec::new(),
+            gripper_head: GripperHead::Gmm,
         }
     }
 
@@ -230,6 +241,8 @@ impl PolicyConfig {
             min_std: DEFAULT_MIN_STD,
             input_stats: None,
             router_window: RouterWindow::Mean,
+            class_token_cameras: Vec::new(),
+            gripper_head: GripperHead::Gmm,
         }
     }
 
@@ -237,9 +250,37 @@ impl PolicyConfig {
         2 + self.cameras.len()
     }
 
-    /// The router's input width: image embeddings of every camera, text, joint, gripper.
+    /// The router's input width: image embeddings of every camera (as wide as its token
+    /// reads them), text, joint, gripper.
     pub fn router_input(&self) -> usize {
-        self.cameras.len() * self.image_dim + self.text_dim + self.joint_dim + self.gripper_dim
+        (0..self.cameras.len()).map(|c| self.image_width(c)).sum::<usize>()
+            + self.text_dim
+            + self.joint_dim
+            + self.gripper_dim
+    }
+
+    /// How many leading values of camera `c`'s embedding its token reads: the class
+    /// token's `hidden_size` for the cameras of `class_token_cameras`, else `image_dim`.
+    pub fn image_width(&self, c: usize) -> usize {
+        match self.cameras.get(c) {
+            Some(key) if self.class_token_cameras.contains(key) => self.clip.vision_config.hidden_size,
+            _ => self.image_dim,
+        }
+    }
+
+    /// `class_token_cameras` names cameras of the policy, under a grid readout.
+    pub fn check_class_token_cameras(&self) -> std::result::Result<(), String> {
+        if let Some(k) = self.class_token_cameras.iter().find(|k| !self.cameras.contains(k)) {
+            return Err(format!("class-token camera `{k}` is none of the policy's cameras {:?}", self.cameras));
+        }
+        let readout = self.clip.vision_config.readout;
+        if !self.class_token_cameras.is_empty() && readout.is_class() {
+            return Err(format!(
+                "class-token cameras {:?}: the readout is already the class token (they need a grid readout)",
+                self.class_token_cameras
+            ));
+        }
+        Ok(())
     }
 }
 
@@ -275,8 +316,8 @@ impl Inputs {
         let n = mask.sum_keepdim(1)?; // (B, 1)
         let mean = |x: &Tensor| -> Result<Tensor> { Ok(x.broadcast_mul(&m)?.sum(1)?.broadcast_div(&n)?) };
         let mut parts = Vec::new();
-        for im in &self.images {
-            parts.push(mean(im)?);
+        for (c, im) in self.images.iter().enumerate() {
+            parts.push(norm.view(c, &mean(im)?)?);
         }
         parts.push(self.text.clone());
         parts.push(mean(&self.joint)?);
@@ -325,9 +366,14 @@ impl Policy {
             c.bias_experts = cfg.bias_experts;
             LoraLinear::new(vb, c, true)
         };
+        cfg.check_class_token_cameras().map_err(|m| shape_err("policy", m))?;
         let vv = vb.pp("vision");
-        let vision =
-            cfg.cameras.iter().map(|c| lora(vv.pp(camera_name(c)), cfg.image_dim, e)).collect::<Result<Vec<_>>>()?;
+        let vision = cfg
+            .cameras
+            .iter()
+            .enumerate()
+            .map(|(i, c)| lora(vv.pp(camera_name(c)), cfg.image_width(i), e))
+            .collect::<Result<Vec<_>>>()?;
         let text = lora(vb.pp("text").pp("proj"), cfg.text_dim, cfg.text_dim)?;
         let joint = lora(vb.pp("state").pp("joint"), cfg.joint_dim, e)?;
         let gripper = lora(vb.pp("state").pp("gripper"), cfg.gripper_dim, e)?;
@@ -365,8 +411,9 @@ impl Policy {
         }
         let ln_f = ln(tv.pp("ln_f"))?;
         let hv = vb.pp("head");
-        let (h, k, a) = (cfg.head_hidden, cfg.modes, cfg.action_dim);
-        let head = vec![lora(hv.pp("l1"), e, h)?, lora(hv.pp("l2"), h, h)?, lora(hv.pp("out"), h, 2 * k * a + k)?];
+        let (h, k, a) = (cfg.head_hidden, cfg.modes, cfg.gripper_head.mixture_dims(cfg.action_dim));
+        let out = 2 * k * a + k + cfg.gripper_head.extra_outputs();
+        let head = vec![lora(hv.pp("l1"), e, h)?, lora(hv.pp("l2"), h, h)?, lora(hv.pp("out"), h, out)?];
         let device = pos.device().clone();
         let tap = match cfg.tap_block {
             Some(n) => {
@@ -586,7 +633,7 @@ impl Policy {
             }
             _ => {
                 for (c, (l, im)) in self.vision.iter().zip(&x.images).enumerate() {
-                    tokens.push(l.forward(&norm.image(c, im)?, &groups[VISION])?);
+                    tokens.push(l.forward(&norm.image(c, &norm.view(c, im)?)?, &groups[VISION])?);
                 }
             }
         }
@@ -609,12 +656,16 @@ impl Policy {
         let j = h.reshape((b, t, n, e))?.narrow(2, 0, 1)?.squeeze(2)?; // joint tokens (B, T, E)
         let z = gelu(&self.head[0].forward(&j, &groups[HEAD])?)?;
         let z = gelu(&self.head[1].forward(&z, &groups[HEAD])?)?;
-        let o = self.head[2].forward(&z, &groups[HEAD])?; // (B, T, 2KA + K)
-        let (k, a) = (cfg.modes, cfg.action_dim);
+        let o = self.head[2].forward(&z, &groups[HEAD])?; // (B, T, 2KA + K [+ 1])
+        let (k, a) = (cfg.modes, cfg.gripper_head.mixture_dims(cfg.action_dim));
         let means = o.narrow(D::Minus1, 0, k * a)?.reshape((b, t, k, a))?;
         let scales = o.narrow(D::Minus1, k * a, k * a)?.reshape((b, t, k, a))?;
         let logits = o.narrow(D::Minus1, 2 * k * a, k)?;
-        Ok(GmmOut { means, scales, logits, min_std: cfg.min_std })
+        let gripper = match cfg.gripper_head {
+            GripperHead::Gmm => None,
+            GripperHead::Logit => Some(o.narrow(D::Minus1, 2 * k * a + k, 1)?.squeeze(D::Minus1)?),
+        };
+        Ok(GmmOut { means, scales, logits, min_std: cfg.min_std, gripper })
     }
 
     /// Every tensor of the policy by checkpoint name: base weights (from `base`), every
@@ -676,4 +727,122 @@ pub fn init_vars(vm: &VarMap, seed: u64) -> Result<()> {
         v.set(&t)?;
     }
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::embed::readout::Readout;
+    use crate::learn::gmm::ActionChoice;
+
+    fn grid_cfg() -> PolicyConfig {
+        let mut cfg = PolicyConfig::cpu(vec!["obs/agentview_rgb".into(), "obs/eye_in_hand_rgb".into()]);
+        cfg.clip.vision_config.readout = Readout::Grid(2);
+        cfg.image_dim = cfg.clip.vision_config.embedding_dim();
+        cfg.class_token_cameras = vec!["obs/agentview_rgb".into()];
+        cfg
+    }
+
+    /// A class-token camera's token and router input read its embedding's first
+    /// `hidden_size` values only; the other camera reads its whole grid.
+    #[test]
+    fn a_class_token_camera_reads_only_the_class_token() {
+        let dev = Device::Cpu;
+        let cfg = grid_cfg();
+        let hidden = cfg.clip.vision_config.hidden_size;
+        assert_eq!(cfg.router_input(), hidden + 5 * hidden + cfg.text_dim + cfg.joint_dim + cfg.gripper_dim);
+        let vm = candle_nn::VarMap::new();
+        let policy = Policy::new(cfg.clone(), VarBuilder::from_varmap(&vm, DType::F32, &dev)).expect("policy");
+        init_vars(&vm, 3).expect("init");
+        assert_eq!(policy.vision[0].config().d_in, hidden);
+        assert_eq!(policy.vision[1].config().d_in, cfg.image_dim);
+        let mut rng = crate::rng::SplitMix64::new(4);
+        let (b, t) = (2, 3);
+        let mut draw = |shape: &[usize]| rng.normal_tensor(shape, DType::F32, &dev).expect("x");
+        let x = Inputs {
+            images: vec![draw(&[b, t, cfg.image_dim]), draw(&[b, t, cfg.image_dim])],
+            taps: None,
+            text: draw(&[b, cfg.text_dim]),
+            joint: draw(&[b, t, cfg.joint_dim]),
+            gripper: draw(&[b, t, cfg.gripper_dim]),
+        };
+        // camera `c`'s embedding from value `from` on replaced by other values
+        let changed = |x: &Inputs, c: usize, from: usize| -> Inputs {
+            let mut y = x.clone();
+            let keep = x.images[c].narrow(2, 0, from).expect("keep");
+            let other = (x.images[c].narrow(2, from, cfg.image_dim - from).expect("rest") + 1.5).expect("other");
+            y.images[c] = Tensor::cat(&[&keep, &other], 2).expect("cat");
+            y
+        };
+        let means = |x: &Inputs| -> Vec<f32> {
+            policy.forward(x, None, None).expect("forward").means.flatten_all().and_then(|m| m.to_vec1()).expect("m")
+        };
+        let mask = Tensor::ones((b, t), DType::F32, &dev).expect("mask");
+        let router = |x: &Inputs| -> Vec<f32> {
+            let r = x.router_input(&mask, &policy.norm).expect("router input");
+            r.flatten_all().and_then(|r| r.to_vec1()).expect("r")
+        };
+        let base = means(&x);
+        assert_eq!(router(&x).len(), b * cfg.router_input());
+        // the agentview cells are not read, its class token and the eye-in-hand cells are
+        assert_eq!(means(&changed(&x, 0, hidden)), base);
+        assert_eq!(router(&changed(&x, 0, hidden)), router(&x));
+        assert_ne!(means(&changed(&x, 0, hidden - 1)), base);
+        assert_ne!(means(&changed(&x, 1, hidden)), base);
+        assert_ne!(router(&changed(&x, 1, hidden)), router(&x));
+    }
+
+    /// A logit gripper head: one output beside a mixture over the arm's six dimensions,
+    /// the action's last value ±1, the field kept through the configuration's JSON.
+    #[test]
+    fn a_logit_gripper_head_adds_one_output() {
+        let dev = Device::Cpu;
+        let mut cfg = PolicyConfig::cpu(vec!["obs/agentview_rgb".into()]);
+        assert!(!serde_json::to_string(&cfg).expect("json").contains("gripper_head"));
+        cfg.gripper_head = GripperHead::Logit;
+        let text = serde_json::to_string(&cfg).expect("json");
+        assert!(text.contains(r#""gripper_head":"logit""#), "{text}");
+        assert_eq!(serde_json::from_str::<PolicyConfig>(&text).expect("back"), cfg);
+        let vm = candle_nn::VarMap::new();
+        let policy = Policy::new(cfg.clone(), VarBuilder::from_varmap(&vm, DType::F32, &dev)).expect("policy");
+        init_vars(&vm, 3).expect("init");
+        let (k, a) = (cfg.modes, cfg.action_dim);
+        assert_eq!(policy.head[2].config().d_out, 2 * k * (a - 1) + k + 1);
+        let mut rng = crate::rng::SplitMix64::new(5);
+        let (b, t) = (2, 3);
+        let mut draw = |shape: &[usize]| rng.normal_tensor(shape, DType::F32, &dev).expect("x");
+        let x = Inputs {
+            images: vec![draw(&[b, t, cfg.image_dim])],
+            taps: None,
+            text: draw(&[b, cfg.text_dim]),
+            joint: draw(&[b, t, cfg.joint_dim]),
+            gripper: draw(&[b, t, cfg.gripper_dim]),
+        };
+        let out = policy.forward(&x, None, None).expect("forward");
+        assert_eq!(out.means.dims(), [b, t, k, a - 1]);
+        assert_eq!(out.gripper.as_ref().map(|g| g.dims().to_vec()), Some(vec![b, t]));
+        let act: Vec<Vec<f32>> = out.action(t - 1, ActionChoice::Mode, None).and_then(|a| Ok(a.to_vec2()?)).expect("a");
+        assert!(act.iter().all(|row| row.len() == a && row[a - 1].abs() == 1.0), "{act:?}");
+        let actions = draw(&[b, t, a]);
+        let nll = out.nll(&actions, &Tensor::ones((b, t), DType::F32, &dev).expect("mask")).expect("nll");
+        assert!(nll.to_scalar::<f32>().expect("scalar").is_finite());
+    }
+
+    #[test]
+    fn class_token_cameras_are_checked_and_kept_in_the_configuration() {
+        let cfg = grid_cfg();
+        let text = serde_json::to_string(&cfg).expect("json");
+        assert_eq!(serde_json::from_str::<PolicyConfig>(&text).expect("back"), cfg);
+        let plain = PolicyConfig::cpu(vec!["obs/agentview_rgb".into()]);
+        assert!(!serde_json::to_string(&plain).expect("json").contains("class_token_cameras"));
+        let mut unknown = cfg.clone();
+        unknown.class_token_cameras = vec!["obs/wrist".into()];
+        assert!(unknown.check_class_token_cameras().unwrap_err().contains("obs/wrist"));
+        let mut class = cfg.clone();
+        class.clip.vision_config.readout = Readout::Class;
+        class.image_dim = class.clip.vision_config.embedding_dim();
+        assert!(class.check_class_token_cameras().unwrap_err().contains("grid readout"));
+        let dev = Device::Cpu;
+        assert!(Policy::new(class, VarBuilder::from_varmap(&candle_nn::VarMap::new(), DType::F32, &dev)).is_err());
+    }
 }

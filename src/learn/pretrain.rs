@@ -46,6 +46,10 @@ pub struct PretrainOptions {
     pub shift: usize,
     /// The image tower's readout, what the policy (and every cache made from it) reads.
     pub readout: Readout,
+    /// Cameras whose token reads only the readout's class token ([`PolicyConfig::class_token_cameras`]).
+    pub class_token_cameras: Vec<String>,
+    /// How the head gives the gripper ([`PolicyConfig::gripper_head`]).
+    pub gripper_head: crate::learn::gmm::GripperHead,
     pub out: PathBuf,
     pub overwrite: bool,
     pub device: Device,
@@ -87,6 +91,9 @@ pub fn pretrain(opts: &PretrainOptions, log: &dyn Fn(String)) -> anyhow::Result<
     cfg.clip.vision_config.readout = opts.readout;
     cfg.image_dim = cfg.clip.vision_config.embedding_dim();
     cfg.clip.check().map_err(|e| anyhow::anyhow!("--readout {}: {e}", opts.readout.name()))?;
+    cfg.class_token_cameras = opts.class_token_cameras.clone();
+    cfg.gripper_head = opts.gripper_head;
+    cfg.check_class_token_cameras().map_err(|e| anyhow::anyhow!("--class-token-camera: {e}"))?;
     let work = tempfile::tempdir()?;
     let tokenizer_path: PathBuf;
     let varmap = candle_nn::VarMap::new();
@@ -328,7 +335,9 @@ fn embedding_stats(
             }
         }
         let stats = rs.finish();
-        let stats = if cfg.clip.vision_config.readout.is_class() { stats } else { stats.with_median_floor() };
+        // a grid's cells get a scale floor; a camera that reads the class token alone keeps its spread
+        let class = cfg.clip.vision_config.readout.is_class() || cfg.image_width(c) < cfg.image_dim;
+        let stats = if class { stats } else { stats.with_median_floor() };
         out.insert(image_key(camera), stats);
     }
     let texts = enc.embed_texts(&instructions.iter().map(String::as_str).collect::<Vec<_>>())?;

@@ -3,6 +3,7 @@
 use std::path::PathBuf;
 
 use dmpel::embed::clip::Readout;
+use dmpel::learn::gmm::GripperHead;
 use dmpel::learn::pretrain::{self, Preset, PretrainOptions};
 
 use super::{check_min_std, DataArgs, OptimArgs};
@@ -41,6 +42,18 @@ pub struct Args {
     /// encoder configuration, so caches and the runtime read the same
     #[arg(long, default_value = "class", value_parser = Readout::parse)]
     readout: Readout,
+    /// A camera whose token (and router input) reads only the class token of the
+    /// `grid:G` readout, while the other cameras read the whole grid (e.g.
+    /// `obs/agentview_rgb`, keeping the eye-in-hand camera's grid); repeatable. Recorded
+    /// in the policy configuration; caches still hold the whole readout
+    #[arg(long = "class-token-camera", value_name = "CAMERA")]
+    class_token_cameras: Vec<String>,
+    /// How the head gives the gripper: `gmm` (the mixture's last dimension, like the
+    /// arm's) or `logit` (a Bernoulli logit trained with cross-entropy on the command's
+    /// sign beside a mixture over the arm's dimensions; closes where it is > 0).
+    /// Recorded in the policy configuration
+    #[arg(long, value_enum, default_value_t = GripperHead::Gmm)]
+    gripper_head: GripperHead,
     #[command(flatten)]
     optim: OptimArgs,
     /// Output checkpoint folder
@@ -55,6 +68,14 @@ pub fn run(a: Args) -> anyhow::Result<PathBuf> {
     if !(a.state_loss.is_finite() && a.state_loss >= 0.0) {
         return Err(crate::UsageError(format!("--state-loss {}: must be a finite number ≥ 0", a.state_loss)).into());
     }
+    if let Some(k) = a.class_token_cameras.iter().find(|k| !pretrain::CAMERAS.contains(&k.as_str())) {
+        return Err(
+            crate::UsageError(format!("--class-token-camera {k}: expected one of {:?}", pretrain::CAMERAS)).into()
+        );
+    }
+    if !a.class_token_cameras.is_empty() && a.readout.is_class() {
+        return Err(crate::UsageError("--class-token-camera needs a grid readout (--readout grid:G)".into()).into());
+    }
     let opts = PretrainOptions {
         manifest: a.data.manifest(false)?,
         preset: a.preset,
@@ -67,6 +88,8 @@ pub fn run(a: Args) -> anyhow::Result<PathBuf> {
         state_loss: a.state_loss,
         shift: a.shift,
         readout: a.readout,
+        class_token_cameras: a.class_token_cameras,
+        gripper_head: a.gripper_head,
         out: a.out,
         overwrite: a.overwrite,
         device: candle_core::Device::Cpu,
