@@ -68,8 +68,13 @@ pub fn gripper_bce(logits: &Tensor, commands: &Tensor) -> Result<Tensor> {
     if logits.dims() != commands.dims() {
         return Err(shape_err("gripper_bce", format!("logits {:?}, commands {:?}", logits.dims(), commands.dims())));
     }
-    let y = commands.gt(0.0)?.to_dtype(logits.dtype())?.affine(2.0, -1.0)?;
+    let y = plus_minus(commands, logits.dtype())?;
     Ok(softplus(&(logits * y)?.neg()?)?)
+}
+
+/// +1 where `x` > 0, else −1 (the gripper command of a sign), as `dtype`.
+fn plus_minus(x: &Tensor, dtype: DType) -> Result<Tensor> {
+    Ok(x.gt(0.0)?.to_dtype(dtype)?.affine(2.0, -1.0)?)
 }
 
 /// How the action is read from the mixture at inference. The gripper is the last
@@ -285,7 +290,7 @@ impl GmmOut {
         };
         let choice = if choice == ActionChoice::GripperSign { ActionChoice::Mode } else { choice };
         let arm = choose_action(&means, &scales, &logits, self.min_std, choice, rng)?; // (B, A)
-        let close = g.narrow(1, t, 1)?.gt(0.0)?.to_dtype(arm.dtype())?.affine(2.0, -1.0)?; // (B, 1)
+        let close = plus_minus(&g.narrow(1, t, 1)?, arm.dtype())?; // (B, 1)
         Ok(Tensor::cat(&[&arm, &close], 1)?)
     }
 }

@@ -68,14 +68,6 @@ pub fn run(a: Args) -> anyhow::Result<PathBuf> {
     if !(a.state_loss.is_finite() && a.state_loss >= 0.0) {
         return Err(crate::UsageError(format!("--state-loss {}: must be a finite number ≥ 0", a.state_loss)).into());
     }
-    if let Some(k) = a.class_token_cameras.iter().find(|k| !pretrain::CAMERAS.contains(&k.as_str())) {
-        return Err(
-            crate::UsageError(format!("--class-token-camera {k}: expected one of {:?}", pretrain::CAMERAS)).into()
-        );
-    }
-    if !a.class_token_cameras.is_empty() && a.readout.is_class() {
-        return Err(crate::UsageError("--class-token-camera needs a grid readout (--readout grid:G)".into()).into());
-    }
     let opts = PretrainOptions {
         manifest: a.data.manifest(false)?,
         preset: a.preset,
