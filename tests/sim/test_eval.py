@@ -68,6 +68,28 @@ class RecordingRuntime:
         return np.arange(6, dtype=np.float32) * len(self.calls)
 
 
+class MovingRecorder:
+    """Harness policy that moves the hand down and sideways and records, at every step,
+    the observation it is given and the simulator state it acts in."""
+
+    cameras = True
+
+    def __init__(self):
+        self.seen = []
+        RECORDED.append(self)
+
+    def begin(self, env, task, instruction, slot):
+        self.env = env
+
+    def act(self, obs):
+        self.seen.append((obs["agentview_image"].copy(), obs["robot0_eye_in_hand_image"].copy(),
+                          obs["robot0_joint_pos"].copy(), self.env.sim.get_state().flatten().copy()))
+        return np.array([0.5, 0.3, -0.5, 0, 0, 0, -1.0])
+
+    def coefficients(self):
+        return None
+
+
 def _factory(name, **kwargs):
     return {"kind": "factory", "target": f"test_eval:{name}", "kwargs": kwargs}
 
@@ -151,6 +173,31 @@ def test_runtime_inputs_video_and_coefficients(tmp_path):
         assert n == steps + 1
     else:
         assert len(os.listdir(video)) == steps + 1
+
+
+def test_the_policy_sees_the_state_it_acts_in(tmp_path):
+    """Every frame the harness passes is the render of the state the policy then acts in,
+    as the demos are rendered (rollout.render_states), pixel for pixel, and the joints are
+    that state's: robosuite's own step observation shows the previous step's frames."""
+    from dmpel_sim.evaluate import evaluate
+    from dmpel_sim.generate import _task_env
+    from dmpel_sim.rollout import render_states
+
+    RECORDED.clear()
+    evaluate(SUITE, [TASK], "report", 1, _factory("MovingRecorder"), "rec", str(tmp_path / "m.json"),
+             workers=1, max_steps=8)
+    (p,) = RECORDED
+    assert len(p.seen) == 8
+    env, _, _ = _task_env(SUITE, TASK)
+    demo = render_states(env, np.stack([s for *_, s in p.seen]))
+    moved = 0
+    for t, (agent, eye, joint, _) in enumerate(p.seen):
+        np.testing.assert_array_equal(agent, demo["agentview_rgb"][t], err_msg=f"agentview, step {t}")
+        np.testing.assert_array_equal(eye, demo["eye_in_hand_rgb"][t], err_msg=f"eye-in-hand, step {t}")
+        np.testing.assert_allclose(joint, demo["joint_states"][t], atol=1e-9)
+        if t:
+            moved += not np.array_equal(demo["eye_in_hand_rgb"][t], demo["eye_in_hand_rgb"][t - 1])
+    assert moved >= 6, "the hand moves, so consecutive frames differ (a one-step lag would show)"
 
 
 def test_png_writer(tmp_path):

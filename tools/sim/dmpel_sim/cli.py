@@ -60,6 +60,19 @@ def build_parser():
     _add_render(p, "the demos' cameras draw")
     p.add_argument("--compress", type=int, default=None, metavar="LEVEL",
                    help="gzip level for datasets (default: none, like LIBERO)")
+    p.add_argument("--policy", default=None, metavar="CHECKPOINT_DIR",
+                   help="handover demos (DAgger-style): this policy acts first, then the expert takes over and "
+                        "finishes; only the expert's part is recorded (see --handover)")
+    p.add_argument("--handover", default="10-70", metavar="LO-HI",
+                   help="with --policy: the policy's steps before the expert takes over, drawn per attempt "
+                        "(seeded) from LO..HI; an attempt where the policy lifts the object or solves the task "
+                        "first writes nothing (default 10-70)")
+    p.add_argument("--slots", default=None, help="with --policy: the policy's lifelong slot of each task "
+                                                 "(default: position in --tasks)")
+    _add_action(p)
+    p.add_argument("--base", default=None, metavar="DIR",
+                   help="start each task's file with the demos of DIR's file for that task (copied; DIR is "
+                        "only read): the aggregated dataset of a DAgger round")
     p.set_defaults(func=cmd_generate)
 
     p = sub.add_parser("expert-eval", help="expert success on LIBERO's 50 fixed initial states (upper bound)")
@@ -255,9 +268,24 @@ def cmd_generate(args):
         raise SimError(f"--compress must be 0-9 (got {args.compress})")
     if args.max_attempts is not None and args.max_attempts < 1:
         raise SimError(f"--max-attempts must be at least 1 (got {args.max_attempts})")
+    policy = handover = slots = None
+    if args.policy is not None:
+        from .evaluate import _checkpoint_files, parse_id_list
+        from .handover import HandoverRange
+
+        _checkpoint_files(args.policy)
+        handover = HandoverRange.parse(args.handover)
+        policy = {"kind": "checkpoint", "path": os.path.abspath(args.policy), "t_syn": 1, "top_k": None,
+                  "action": args.action, "action_seed": args.seed}
+        slots = parse_id_list(args.slots, "slot list") if args.slots is not None else None
+    elif args.slots is not None or args.action is not None:
+        raise SimError("--slots and --action choose how the --policy acts; there is no --policy")
+    if args.base is not None and not os.path.isdir(args.base):
+        raise SimError(f"--base {args.base}: no such folder")
     generate(args.suite, args.tasks, args.demos, args.out, seed=args.seed, workers=args.workers,
              max_attempts=args.max_attempts, compression=args.compress, render_meshes=args.render_meshes,
-             action_noise=args.action_noise, tail_steps=args.tail_steps)
+             action_noise=args.action_noise, tail_steps=args.tail_steps, policy=policy, handover=handover,
+             slots=slots, base=args.base)
     return 0
 
 

@@ -243,6 +243,39 @@ def set_cameras(env, enabled):
         env.modify_observable(name, "active", bool(enabled))
 
 
+def observe(env, cameras):
+    """The observation of the env's current state, every observable sampled now (the
+    cameras too if `cameras`), as `set_sim_state` and so the demos' renders see it.
+
+    mj_forward first: after mj_step the kinematics (body and camera poses) are still
+    those computed before the last substep's integration; forward brings them to the
+    state (mj_step recomputes all of it from the same state, so the physics is unchanged)."""
+    env.sim.forward()
+    set_cameras(env, cameras)
+    env._update_observables(force=True)
+    obs = env._get_observations()
+    set_cameras(env, False)
+    return obs
+
+
+def step_observed(env, action, cameras):
+    """env.step(action), then the observation of the state it reached (`observe`).
+
+    robosuite 1.4's own step observation is not that state's: each observable is
+    sampled inside the step's 25 physics substeps once its accumulated time reaches the
+    control period, and 25 x 0.002 s sums to just under 0.05 s, so a camera switched on
+    at a step's end is sampled at the next step's first substep. Its image then shows
+    the previous control step while the joints are nearly current (measured on
+    LIBERO-Object task 0: the step's agentview and eye-in-hand frames equal the render
+    of the state one step earlier, pixel for pixel; here they equal the render of the
+    state reached, pixel for pixel, and the joints and fingers match exactly). The demos are rendered from each
+    recorded state, so a policy fed robosuite's frames would act one step late. Cameras
+    are off during the substeps here, so each step still renders once."""
+    set_cameras(env, False)
+    _, reward, done, info = env.step(action)
+    return observe(env, cameras), reward, done, info
+
+
 def reset_env(env):
     """env.reset() retried on placement failures (as LIBERO's ControlEnv does)."""
     from robosuite.utils.errors import RandomizationError

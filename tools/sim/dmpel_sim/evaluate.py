@@ -220,9 +220,8 @@ def run_episode(job):
     E.reset_env(env)
     obs = E.set_sim_state(env, states[job["init_state"]])
     for k in range(SETTLE_STEPS):
-        if k == SETTLE_STEPS - 1:
-            E.set_cameras(env, want_images)  # render only the observation the policy starts from
         obs, _, _, _ = env.step(NOOP)
+    obs = E.observe(env, want_images)  # render only the observation the policy starts from
 
     outcome = Outcome.of(env, bddl_text)
     where = f"{job['suite']}[{job['task']}] init state {job['init_state']}"
@@ -248,7 +247,7 @@ def run_episode(job):
         if coeffs is not None:
             if c is not None:
                 coeffs.append([float(x) for x in np.asarray(c, dtype=np.float64).reshape(-1)])
-        obs, _, _, _ = env.step(a)
+        obs, _, _, _ = E.step_observed(env, a, want_images)  # this state's frames, as the demos'
         if outcome is not None:
             outcome.step(a)
         steps = t + 1

@@ -21,6 +21,7 @@ POS_SCALE = 0.05           # OSC_POSE: action 1.0 = 5 cm position goal offset
 ROT_SCALE = 0.5            # OSC_POSE: action 1.0 = 0.5 rad rotation goal offset
 WRIST_ABOVE_GRIP = 0.21    # wrist centre above the grip site, hand pointing down
 COMFORT_REACH = 0.60       # grasps beyond this shoulder-wrist distance are penalised
+TAKEOVER_DESCEND_XY = 0.03  # take_over(): a hand this close (xy) to the grasp, below hover, descends
 
 
 class NotSolvable(SimError):
@@ -135,6 +136,22 @@ class PickPlaceExpert:
         self.gripper = -1.0
         self._eef0_axes = None
         self._place_xy = None
+
+    def take_over(self):
+        """Start from the env as it stands (settled; e.g. where a policy left the arm)
+        instead of from a fresh placement: plan as after settling, then enter the phase
+        that the expert's own demos show in that state. A hand below the hover height
+        and within TAKEOVER_DESCEND_XY of the grasp point descends straight to it (in a
+        demo the hand there is descending: going back up to hover would label the same
+        state with the opposite move); anywhere else it approaches."""
+        pos, R = self.scene.eef()
+        self._eef0_axes = self._finger_local()
+        self.R_home = R.copy()
+        self._plan_grasp()
+        self._plan_hover()
+        near = np.linalg.norm(pos[:2] - self.grasp_xy) < TAKEOVER_DESCEND_XY
+        self._goto("descend" if near and pos[2] < self.hover_z else "approach")
+        self.t = SETTLE_STEPS
 
     # ----- planning
     def _finger_local(self):

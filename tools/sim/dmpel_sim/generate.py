@@ -15,14 +15,17 @@ import numpy as np
 
 from . import env as E
 from .errors import SimError
+from .handover import HandoverStop
 from .render_meshes import RenderMeshes, render_record
 
 _CACHE = {}
 
 
-def _worker_init():
-    # one worker per core: keep llvmpipe from oversubscribing the cores
+def _worker_init(threads=1):
+    # one worker per core: keep llvmpipe from oversubscribing the cores; a policy
+    # (handover demos) runs its Rust runtime on the worker's share
     os.environ.setdefault("LP_NUM_THREADS", "1")
+    os.environ.setdefault("RAYON_NUM_THREADS", str(threads))
     E._libero()
 
 
@@ -47,13 +50,28 @@ def run_job(job):
 
     env, task, text = _task_env(job["suite"], job["task"], job.get("render_meshes", "simplified"))
     t0 = time.time()
+    handover = None
     if job["mode"] == "fixed":
         init = E.fixed_init_states(task)[job["attempt"]]
         E.reset_env(env)
     else:
-        init = R.sample_fresh_state(env, R.episode_seed(job["seed"], job["suite"], job["task"], job["attempt"]))
+        ep_seed = R.episode_seed(job["seed"], job["suite"], job["task"], job["attempt"])
+        init = R.sample_fresh_state(env, ep_seed)
+        if job.get("policy") is not None:
+            from .evaluate import _policy
+            from .handover import HandoverRange, drive_policy
+
+            want = HandoverRange(*job["handover"]).draw(ep_seed)
+            stop, taken = drive_policy(env, task, text, init, want, _policy(job["policy"]), job["slot"])
+            handover = {"drawn": want, "step": taken, "stop": stop.value}
+            if stop != HandoverStop.STEPS:  # lifted or solved: nothing the open-handed expert should show
+                return {"success": False, "attempt": job["attempt"], "handover": handover, "recorded": 0,
+                        "solve_s": time.time() - t0}
+            init = None  # the expert takes over where the policy stopped
     res = R.run_expert(env, text, init, record=job["render"], seed=job["attempt"],
                        action_noise=job.get("action_noise", 0.0), tail_steps=job.get("tail_steps", 0))
+    if handover is not None:
+        res["handover"] = handover
     res["solve_s"] = time.time() - t0
     if job["render"] and res["success"]:
         t1 = time.time()
@@ -71,7 +89,8 @@ class Runner:
         self.pool = None
         if self.workers > 1:
             self.pool = ProcessPoolExecutor(
-                max_workers=self.workers, mp_context=mp.get_context("spawn"), initializer=_worker_init
+                max_workers=self.workers, mp_context=mp.get_context("spawn"), initializer=_worker_init,
+                initargs=(max(1, (os.cpu_count() or 1) // self.workers),)
             )
 
     def ordered(self, jobs, want=None):
@@ -147,7 +166,17 @@ def bddl_rel_name(task):
 
 
 def generate(suite, task_spec, demos, out_dir, seed=0, workers=2, max_attempts=None, compression=None,
-             render_meshes=RenderMeshes.SIMPLIFIED, action_noise=0.0, tail_steps=0):
+             render_meshes=RenderMeshes.SIMPLIFIED, action_noise=0.0, tail_steps=0, policy=None, handover=None,
+             slots=None, base=None):
+    """Write `demos` new demos per task to `out_dir`.
+
+    With `policy` (a harness policy spec, see evaluate.make_policy) every demo is a
+    handover demo (handover.py): the policy acts for a number of steps drawn from
+    `handover` (a HandoverRange), then the expert finishes; `slots` maps a task index to
+    the policy's lifelong slot (default: the task's position in the task list). With
+    `base` (a folder of demo files) each task's file starts with the base file's demos,
+    copied as they are, then the new ones: one aggregated dataset per task, as DAgger
+    trains on."""
     from .hdf5io import DemoWriter, write_json_atomic
 
     if demos < 1:
@@ -158,15 +187,33 @@ def generate(suite, task_spec, demos, out_dir, seed=0, workers=2, max_attempts=N
         raise SimError(f"--tail-steps must be at least 0 (got {tail_steps})")
     tasks = E.resolve_tasks(suite, task_spec)
     tasks = check_supported(tasks, task_spec)
+    if (policy is None) != (handover is None):
+        raise SimError("a policy and a handover range go together (--policy with --handover)")
+    if slots is not None and len(slots) != len(tasks):
+        raise SimError(f"--slots names {len(slots)} slot(s) for {len(tasks)} task(s)")
+    base_files = {}
+    if base is not None:
+        for task in tasks:
+            bp = os.path.join(base, task.demo_file_name)
+            if not os.path.isfile(bp):
+                raise SimError(f"{bp}: no demo file for task {task.index} of {suite} in --base {base}")
+            if os.path.abspath(bp) == os.path.abspath(os.path.join(out_dir, task.demo_file_name)):
+                raise SimError(f"--base {base} is the output folder: the base demos would be overwritten",
+                               hint="write the aggregated files to another folder")
+            base_files[task.index] = bp
     os.makedirs(out_dir, exist_ok=True)
     runner = Runner(workers)
     report = {"suite": suite, "seed": seed, "demos_per_task": demos, "workers": runner.workers,
               **render_record(render_meshes), "action_noise": action_noise, "tail_steps": tail_steps, "tasks": []}
+    if policy is not None:
+        report["handover"] = {"policy": policy.get("path", policy.get("target")), "steps": str(handover)}
+    if base is not None:
+        report["base"] = os.path.abspath(base)
     ok_all = True
     t_all = time.time()
     try:
-        for task in tasks:
-            limit = max_attempts or (2 * demos + 10)
+        for pos, task in enumerate(tasks):
+            limit = max_attempts or ((4 if policy is not None else 2) * demos + 10)
             text = open(task.bddl_path, "r", encoding="utf-8").read()
             info = E.problem_info(task)
             kwargs = E.env_kwargs_for(task, cameras=True)
@@ -181,24 +228,41 @@ def generate(suite, task_spec, demos, out_dir, seed=0, workers=2, max_attempts=N
             extra["tail_steps"] = tail_steps
             extra["object_poses"] = {"layout": "per object: position xyz (world), quaternion wxyz",
                                      "objects": _object_names(suite, task.index, render_meshes)}
+            slot = pos if slots is None else slots[pos]
+            if policy is not None:
+                extra["handover"] = {"policy": report["handover"]["policy"], "slot": slot, "steps": str(handover)}
             writer = DemoWriter(path, env_name, info, bddl_rel_name(task), text, kwargs, compression=compression,
                                 extra_env_args=extra)
+            n_base = 0
             fixed = E.fixed_init_states(task)
             t0 = time.time()
             n_ok = n_try = 0
             steps = []
+            stops = {s.value: 0 for s in HandoverStop}
+            handed = []
             aborted = None
             try:
+                if task.index in base_files:
+                    n_base = writer.copy_demos(base_files[task.index], text)
+                    extra["base"] = {"file": os.path.abspath(base_files[task.index]), "demos": n_base}
+                    writer.set_env_args(extra)
                 jobs = (
                     {"suite": suite, "task": task.index, "attempt": a, "seed": seed, "mode": "fresh", "render": True,
                      "render_meshes": str(render_meshes), "action_noise": action_noise,
-                     "tail_steps": tail_steps}
+                     "tail_steps": tail_steps, "policy": policy, "slot": slot,
+                     "handover": None if handover is None else (handover.lo, handover.hi)}
                     for a in range(limit)
                 )
                 gen = runner.ordered(jobs, want=lambda: demos - n_ok)
+                n_skipped = 0  # attempts the policy ended itself (lifted or solved): no expert part
                 for res in gen:
                     n_try += 1
+                    if "handover" in res:
+                        stops[res["handover"]["stop"]] += 1
+                        n_skipped += res["handover"]["stop"] != HandoverStop.STEPS.value
                     if res["success"]:
+                        if "handover" in res:
+                            handed.append({"step": res["handover"]["step"], "stop": res["handover"]["stop"]})
                         s0 = res["states"][0]
                         assert np.min(np.abs(fixed - s0).max(axis=1)) > 1e-6, "fresh state equals a fixed one"
                         writer.add(res["states"], res["actions"], res["obs"], res["model_xml"])
@@ -211,7 +275,7 @@ def generate(suite, task_spec, demos, out_dir, seed=0, workers=2, max_attempts=N
                         )
                     if n_ok >= demos:
                         break
-                    if n_try >= 10 and n_ok == 0:
+                    if n_try - n_skipped >= 10 and n_ok == 0:
                         aborted = "no success in the first 10 attempts"
                         break
                 gen.close()
@@ -227,12 +291,17 @@ def generate(suite, task_spec, demos, out_dir, seed=0, workers=2, max_attempts=N
                 "file": os.path.basename(path),
                 "demos_requested": demos,
                 "demos_written": n_ok,
+                **({"base_demos": n_base} if task.index in base_files else {}),
                 "attempts": n_try,
                 "success_rate": n_ok / max(1, n_try),
                 "mean_steps": float(np.mean(steps)) if steps else None,
                 "seconds": round(el, 1),
                 "demos_per_min": round(60.0 * n_ok / el, 2) if el > 0 else None,
             }
+            if policy is not None:
+                # attempts by how the policy's part ended; each demo written: its handover step and why
+                entry["handover_stops"] = stops
+                entry["handover_steps"] = handed
             if aborted:
                 entry["aborted"] = aborted
             if n_ok < demos:

@@ -5,6 +5,8 @@ import os
 
 import numpy as np
 
+from .errors import SimError
+
 OBS_KEYS = (
     "agentview_rgb",
     "eye_in_hand_rgb",
@@ -92,6 +94,37 @@ class DemoWriter:
         ep.attrs["init_state"] = np.asarray(states[0], dtype=np.float64)
         self.n += 1
         self.total += n
+
+    def set_env_args(self, extra_env_args):
+        """Update our keys of data@env_args (beside LIBERO's)."""
+        env_args = json.loads(self.grp.attrs["env_args"])
+        env_args.update(extra_env_args)
+        self.grp.attrs["env_args"] = json.dumps(env_args)
+
+    def copy_demos(self, path, bddl_text):
+        """Append every demo of the LIBERO demo file `path` (demo_0, demo_1, ... in index
+        order, every dataset and attribute as it is); its task must be this file's (the
+        same BDDL text). Returns how many were copied. `path` is only read."""
+        import h5py
+
+        with h5py.File(path, "r") as src:
+            if "data" not in src:
+                raise SimError(f"{path}: no 'data' group (not a LIBERO demo file)")
+            data = src["data"]
+            theirs = data.attrs.get("bddl_file_content")
+            if isinstance(theirs, bytes):
+                theirs = theirs.decode("utf-8")
+            if theirs != bddl_text:
+                raise SimError(f"{path}: data@bddl_file_content is another task's than the demos generated here")
+            names = [k for k in data.keys() if k.startswith("demo_") and k[5:].isdigit()]
+            names.sort(key=lambda k: int(k[5:]))
+            for k in names:
+                if "actions" not in data[k]:
+                    raise SimError(f"{path}: data/{k} has no 'actions'")
+                self.f.copy(data[k], self.grp, name=f"demo_{self.n}")
+                self.n += 1
+                self.total += int(data[k]["actions"].shape[0])
+        return len(names)
 
     def close(self):
         """Finish and move into place."""

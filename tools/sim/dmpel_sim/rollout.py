@@ -26,7 +26,9 @@ def sample_fresh_state(env, ep_seed):
 
 def run_expert(env, bddl_text, init_state, record=True, max_steps=MAX_STEPS, seed=0, action_noise=0.0,
                tail_steps=0):
-    """Run the expert from `init_state` (pre-settle), cameras off.
+    """Run the expert from `init_state` (pre-settle), cameras off; `init_state` None: take
+    over the env as it stands (already settled, e.g. where a policy left it; see
+    handover.py): nothing is reset, no settle steps run, and recording starts at once.
 
     Returns dict(success, steps, states, actions, model_xml, init_state, failed):
     the settle no-ops are executed but not recorded (as LIBERO drops its first
@@ -47,15 +49,20 @@ def run_expert(env, bddl_text, init_state, record=True, max_steps=MAX_STEPS, see
     done or the success predicate no longer holds.
     """
     E.set_cameras(env, False)
-    E.set_sim_state(env, init_state)
+    settle = SETTLE_STEPS
+    if init_state is not None:
+        E.set_sim_state(env, init_state)
     expert = PickPlaceExpert(env, bddl_text, rng=np.random.default_rng(seed))
+    if init_state is None:
+        settle = 0  # the scene has settled: plan from it now
+        expert.take_over()
     noise_rng = np.random.default_rng([seed, 0x4E4F495345])
     states, actions = [], []
     hold = 0
     success = False
     tail = 0
     for t in range(max_steps):
-        recording = t >= SETTLE_STEPS
+        recording = t >= settle
         if record and recording:
             states.append(env.sim.get_state().flatten().copy())
         a = np.asarray(expert.act(), dtype=np.float64)
