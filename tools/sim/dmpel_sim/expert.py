@@ -151,7 +151,6 @@ class PickPlaceExpert:
         self._plan_hover()
         near = np.linalg.norm(pos[:2] - self.grasp_xy) < TAKEOVER_DESCEND_XY
         self._goto("descend" if near and pos[2] < self.hover_z else "approach")
-        self.t = SETTLE_STEPS
 
     # ----- planning
     def _finger_local(self):

@@ -254,12 +254,10 @@ def generate(suite, task_spec, demos, out_dir, seed=0, workers=2, max_attempts=N
                     for a in range(limit)
                 )
                 gen = runner.ordered(jobs, want=lambda: demos - n_ok)
-                n_skipped = 0  # attempts the policy ended itself (lifted or solved): no expert part
                 for res in gen:
                     n_try += 1
                     if "handover" in res:
                         stops[res["handover"]["stop"]] += 1
-                        n_skipped += res["handover"]["stop"] != HandoverStop.STEPS.value
                     if res["success"]:
                         if "handover" in res:
                             handed.append({"step": res["handover"]["step"], "stop": res["handover"]["stop"]})
@@ -275,7 +273,9 @@ def generate(suite, task_spec, demos, out_dir, seed=0, workers=2, max_attempts=N
                         )
                     if n_ok >= demos:
                         break
-                    if n_try - n_skipped >= 10 and n_ok == 0:
+                    # attempts the policy ended itself (lifted or solved) had no expert part
+                    ended = stops[HandoverStop.LIFTED.value] + stops[HandoverStop.SOLVED.value]
+                    if n_try - ended >= 10 and n_ok == 0:
                         aborted = "no success in the first 10 attempts"
                         break
                 gen.close()

@@ -66,9 +66,9 @@ def drive_policy(env, task, bddl_text, init_state, steps, policy, slot):
     `steps` control steps, cameras on. Leaves the env where the policy stopped and
     returns (HandoverStop, steps taken); LIFTED means the goal object rose LIFTED_M above
     its settled height."""
-    from .evaluate import _action
+    from .evaluate import _action, _task_data
 
-    instruction = E.problem_info(task)["language_instruction"]
+    instruction, _ = _task_data(task)  # cached per worker, as eval reads it
     E.set_cameras(env, False)
     E.reset_env(env)
     obs = E.set_sim_state(env, init_state)
